@@ -1,0 +1,27 @@
+"""Environments with hidden modes: the pure-JAX pendulum and the MJX Ant Reacher."""
+
+from __future__ import annotations
+
+from cohac_jax.envs.base import Box, Env, mode_params, within
+from cohac_jax.envs.modes import SCHEDULES, mode_at, mode_schedule
+from cohac_jax.envs.pendulum import Pendulum
+
+ENV_NAMES = ("pendulum", "ant_reacher")
+
+
+def make_env(name: str, max_actions: int | None = None) -> Env:
+    """An env by name; `max_actions` overrides the env's primitive-action budget per episode."""
+    if name not in ENV_NAMES:
+        raise ValueError(f"env: unknown name '{name}'; allowed: {list(ENV_NAMES)}")
+    if max_actions is not None and (not isinstance(max_actions, int) or max_actions <= 0):
+        raise ValueError(f"env: max_actions must be a positive int, got {max_actions!r}")
+    kw = {} if max_actions is None else {"max_actions": max_actions}
+    if name == "pendulum":
+        return Pendulum(**kw)
+    from cohac_jax.envs.ant_reacher import AntReacher  # MJX import is slow: only when asked for
+
+    return AntReacher(**kw)
+
+
+__all__ = ["Box", "Env", "ENV_NAMES", "Pendulum", "SCHEDULES", "make_env", "mode_at", "mode_params",
+           "mode_schedule", "within"]

@@ -1,0 +1,154 @@
+"""The environment protocol every cohac-jax env follows.
+
+An env is a small static Python object (hashable, so it can close over jitted code) whose methods
+are pure functions of explicit pytrees: `params` (one mode's physics parameters), `state` (the
+simulator state) and keys. Mode switching is a parameter swap: `params = mode_params(table, mode)`
+with a traced `mode`, so changing modes never recompiles.
+"""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+Array = jax.Array
+PyTree = Any
+
+
+@dataclass(frozen=True)
+class Box:
+    """Axis-aligned bounds; `low`/`high` are tuples so a Box is hashable and static."""
+
+    low: tuple[float, ...]
+    high: tuple[float, ...]
+
+    def __post_init__(self) -> None:
+        if len(self.low) != len(self.high):
+            raise ValueError(f"Box: low has {len(self.low)} dims, high has {len(self.high)}")
+        if any(lo > hi for lo, hi in zip(self.low, self.high, strict=True)):
+            raise ValueError(f"Box: low {self.low} exceeds high {self.high}")
+
+    @property
+    def dim(self) -> int:
+        return len(self.low)
+
+    @property
+    def lo(self) -> Array:
+        return jnp.asarray(self.low, jnp.float32)
+
+    @property
+    def hi(self) -> Array:
+        return jnp.asarray(self.high, jnp.float32)
+
+    @property
+    def half_range(self) -> Array:
+        return (self.hi - self.lo) / 2.0
+
+    @property
+    def center(self) -> Array:
+        return (self.hi + self.lo) / 2.0
+
+    def sample(self, key: Array) -> Array:
+        return jax.random.uniform(key, (self.dim,), jnp.float32, self.lo, self.hi)
+
+    def clip(self, x: Array) -> Array:
+        return jnp.clip(x, self.lo, self.hi)
+
+
+def within(achieved: Array, goal: Array, thresholds: Array) -> Array:
+    """HAC's goal test: every dimension within its threshold."""
+    return jnp.all(jnp.abs(achieved - goal) <= thresholds, axis=-1)
+
+
+class Env(abc.ABC):
+    """A goal-conditioned env with hidden modes, in HAC's terms.
+
+    The agent's state is `observe(state)` (a flat float32 vector). Level 0 acts in `action_space`;
+    levels above propose subgoals in `subgoal_space`; the top level's goal is an end goal.
+    """
+
+    name: str
+    action_space: Box
+    subgoal_space: Box
+    end_goal_space: Box  # where training end goals are drawn
+    end_goal_thresholds: tuple[float, ...]
+    subgoal_thresholds: tuple[float, ...]
+    max_actions: int
+    mode_sets: tuple[str, ...]
+
+    # --- dimensions -----------------------------------------------------------------------
+    @property
+    @abc.abstractmethod
+    def obs_dim(self) -> int: ...
+
+    @property
+    def action_dim(self) -> int:
+        return self.action_space.dim
+
+    @property
+    def end_goal_dim(self) -> int:
+        return len(self.end_goal_thresholds)
+
+    @property
+    def subgoal_dim(self) -> int:
+        return self.subgoal_space.dim
+
+    # --- modes ----------------------------------------------------------------------------
+    @abc.abstractmethod
+    def mode_table(self, mode_set: str) -> PyTree:
+        """Physics parameters stacked over modes: every leaf has leading axis n_modes."""
+
+    def n_modes(self, mode_set: str) -> int:
+        return int(jax.tree_util.tree_leaves(self.mode_table(mode_set))[0].shape[0])
+
+    def check_mode_set(self, mode_set: str) -> None:
+        if mode_set not in self.mode_sets:
+            raise ValueError(f"env '{self.name}': unknown mode set '{mode_set}'; allowed: {list(self.mode_sets)}")
+
+    # --- dynamics -------------------------------------------------------------------------
+    @abc.abstractmethod
+    def reset(self, params: PyTree, key: Array, goal: Array | None = None) -> PyTree:
+        """A start state. `goal` lets an env reject starts too close to the goal (the ant)."""
+
+    @abc.abstractmethod
+    def step(self, params: PyTree, state: PyTree, action: Array) -> PyTree:
+        """One primitive action (all of its physics substeps)."""
+
+    @abc.abstractmethod
+    def observe(self, state: PyTree) -> Array:
+        """The agent's state vector."""
+
+    # --- goals ----------------------------------------------------------------------------
+    @abc.abstractmethod
+    def project_end_goal(self, obs: Array) -> Array: ...
+
+    @abc.abstractmethod
+    def project_subgoal(self, obs: Array) -> Array: ...
+
+    def sample_end_goal(self, key: Array) -> Array:
+        """A training end goal."""
+        return self.end_goal_space.sample(key)
+
+    @abc.abstractmethod
+    def test_end_goal(self, key: Array) -> Array:
+        """An end goal for test episodes."""
+
+    @abc.abstractmethod
+    def dense_reward(self, obs: Array, action: Array, goal: Array) -> Array:
+        """Extrinsic dense reward for the flat 'adapted DDPG' baseline."""
+
+    # --- input checking (host side, before any compile) ----------------------------------
+    def check_action(self, action: Any) -> None:
+        shape = np.shape(action)
+        if shape[-1:] != (self.action_dim,):
+            raise ValueError(f"env '{self.name}': action must have shape (..., {self.action_dim}), got {shape}")
+
+
+def mode_params(table: PyTree, mode: Array) -> PyTree:
+    """The batched parameter swap: one mode's parameters from a stacked table (traced `mode`)."""
+    return jax.tree_util.tree_map(lambda x: x[mode], table)

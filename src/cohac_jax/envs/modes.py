@@ -1,0 +1,39 @@
+"""Mode schedules: which hidden mode is active in each training episode."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+SCHEDULES = ("cyclic", "random")
+
+
+def check_schedule(order: str, switch_every: int, n_modes: int) -> None:
+    if order not in SCHEDULES:
+        raise ValueError(f"mode schedule: unknown order '{order}'; allowed: {list(SCHEDULES)}")
+    if not isinstance(switch_every, int) or isinstance(switch_every, bool) or switch_every <= 0:
+        raise ValueError(f"mode schedule: switch_every must be a positive int, got {switch_every!r}")
+    if not isinstance(n_modes, int) or n_modes <= 0:
+        raise ValueError(f"mode schedule: n_modes must be a positive int, got {n_modes!r}")
+
+
+def mode_schedule(key: jax.Array, n_episodes: int, switch_every: int, n_modes: int, order: str = "cyclic"):
+    """Mode id of each of `n_episodes` episodes: blocks of `switch_every` episodes.
+
+    cyclic: 0, 1, ..., m-1, 0, ... ; random: each block draws a mode uniformly among the modes other
+    than the previous block's (so every switch is a real change), seeded by `key`.
+    """
+    check_schedule(order, switch_every, n_modes)
+    n_blocks = -(-n_episodes // switch_every)
+    if order == "cyclic" or n_modes == 1:
+        blocks = jnp.arange(n_blocks) % n_modes
+    else:
+        # a uniform step of 1..m-1 away from the previous mode, modulo m
+        steps = jax.random.randint(key, (n_blocks,), 1, n_modes).at[0].set(0)
+        blocks = jnp.cumsum(steps) % n_modes
+    return jnp.repeat(blocks, switch_every)[:n_episodes].astype(jnp.int32)
+
+
+def mode_at(episode: jax.Array, blocks: jax.Array, switch_every: int) -> jax.Array:
+    """Mode of a (traced) episode index given the per-block mode ids."""
+    return blocks[jnp.minimum(episode // switch_every, blocks.shape[0] - 1)]

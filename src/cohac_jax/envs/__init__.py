@@ -23,5 +23,15 @@ def make_env(name: str, max_actions: int | None = None) -> Env:
     return AntReacher(**kw)
 
 
-__all__ = ["Box", "Env", "ENV_NAMES", "Pendulum", "SCHEDULES", "make_env", "mode_at", "mode_params",
-           "mode_schedule", "within"]
+__all__ = [
+    "Box",
+    "Env",
+    "ENV_NAMES",
+    "Pendulum",
+    "SCHEDULES",
+    "make_env",
+    "mode_at",
+    "mode_params",
+    "mode_schedule",
+    "within",
+]

@@ -1,0 +1,151 @@
+"""Frozen, validated configuration dataclasses.
+
+Every field is checked on creation; an error names the field, the value and what is allowed, and
+is raised on the host before anything is compiled.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+
+class ConfigError(ValueError):
+    """A config field out of range (a ValueError, so callers may catch either)."""
+
+
+def _fail(cls: str, name: str, value: Any, allowed: str) -> None:
+    raise ConfigError(f"{cls}.{name} = {value!r} is invalid: allowed {allowed}")
+
+
+def _int(obj, name: str, lo: int, hi: int | None = None) -> None:
+    v = getattr(obj, name)
+    if not isinstance(v, int) or isinstance(v, bool) or v < lo or (hi is not None and v > hi):
+        _fail(type(obj).__name__, name, v, f"an int in [{lo}, {hi if hi is not None else 'inf'}]")
+
+
+def _float(obj, name: str, lo: float, hi: float, lo_open: bool = False, hi_open: bool = False) -> None:
+    v = getattr(obj, name)
+    ok = isinstance(v, (int, float)) and not isinstance(v, bool)
+    ok = ok and (v > lo if lo_open else v >= lo) and (v < hi if hi_open else v <= hi)
+    if not ok:
+        lb, rb = "(" if lo_open else "[", ")" if hi_open else "]"
+        _fail(type(obj).__name__, name, v, f"a number in {lb}{lo}, {hi}{rb}")
+
+
+def _choice(obj, name: str, allowed: tuple[str, ...]) -> None:
+    v = getattr(obj, name)
+    if v not in allowed:
+        _fail(type(obj).__name__, name, v, f"one of {list(allowed)}")
+
+
+class _Base:
+    def replace(self, **changes: Any):
+        """A copy with some fields changed (validated again)."""
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+@dataclass(frozen=True)
+class EnvConfig(_Base):
+    """Which env, which modes, and how they switch."""
+
+    name: str = "pendulum"  # pendulum | ant_reacher
+    modes: str = "torque_sign"  # a mode set of the env (pendulum: stationary, torque_sign, mass)
+    max_actions: int | None = None  # primitive-action budget per episode (None: the env's own, 1000)
+    switch_every: int = 200  # training episodes between mode switches
+    schedule: str = "cyclic"  # cyclic | random
+
+    def __post_init__(self) -> None:
+        from cohac_jax.envs import ENV_NAMES, SCHEDULES
+
+        _choice(self, "name", ENV_NAMES)
+        allowed = {
+            "pendulum": ("stationary", "torque_sign", "mass"),
+            "ant_reacher": ("stationary", "torque_sign"),
+        }
+        _choice(self, "modes", allowed[self.name])
+        if self.max_actions is not None:
+            _int(self, "max_actions", 1, 100_000)
+        _int(self, "switch_every", 1)
+        _choice(self, "schedule", SCHEDULES)
+
+    @property
+    def n_modes(self) -> int:
+        return {"stationary": 1, "torque_sign": 2, "mass": 3}[self.modes]
+
+
+@dataclass(frozen=True)
+class HacConfig(_Base):
+    """Hierarchical Actor-Critic (SPEC section 3). Defaults are the pendulum's; see `for_env`."""
+
+    levels: int = 3
+    horizon: int = 10  # H: attempts per level call
+    hidden: tuple[int, ...] = (128, 128, 128)
+    actor_lr: float = 1e-3
+    critic_lr: float = 1e-3
+    gamma: float = 0.98
+    target_networks: bool = False
+    tau: float = 0.05
+    double_q: bool = False  # clipped double Q (thesis future work)
+    subgoal_test_prob: float = 0.3  # lambda
+    random_action_prob: float = 0.2
+    noise: float = 0.1  # Gaussian exploration std as a fraction of each half-range
+    her_goals: int = 3  # hindsight goals per attempt sequence: (n - 1) random + the last
+    batch_size: int = 1024
+    updates_per_episode: int = 40
+    buffer_episodes: int = 200  # ring capacity per level = this many episodes' worth of its max transitions
+    pretrain_episodes: int = 0  # episodes without updates at the start (ant: 25)
+
+    def __post_init__(self) -> None:
+        if isinstance(self.hidden, list):
+            object.__setattr__(self, "hidden", tuple(self.hidden))
+        _int(self, "levels", 1, 6)
+        _int(self, "horizon", 1, 1000)
+        if not (isinstance(self.hidden, tuple) and all(isinstance(h, int) and h > 0 for h in self.hidden)):
+            _fail("HacConfig", "hidden", self.hidden, "a tuple of positive ints")
+        _float(self, "actor_lr", 0.0, 1.0, lo_open=True)
+        _float(self, "critic_lr", 0.0, 1.0, lo_open=True)
+        _float(self, "gamma", 0.0, 1.0)
+        _float(self, "tau", 0.0, 1.0, lo_open=True)
+        _float(self, "subgoal_test_prob", 0.0, 1.0)
+        _float(self, "random_action_prob", 0.0, 1.0)
+        _float(self, "noise", 0.0, 10.0)
+        _int(self, "her_goals", 1, 100)
+        _int(self, "batch_size", 1, 1 << 20)
+        _int(self, "updates_per_episode", 0, 100_000)
+        _int(self, "buffer_episodes", 1, 100_000)
+        _int(self, "pretrain_episodes", 0)
+        for name in ("target_networks", "double_q"):
+            if not isinstance(getattr(self, name), bool):
+                _fail("HacConfig", name, getattr(self, name), "True or False")
+
+    @staticmethod
+    def for_env(env: str, **overrides: Any) -> HacConfig:
+        """SPEC defaults per env (pendulum / ant), then overrides."""
+        base = {
+            "pendulum": {},
+            "ant_reacher": dict(random_action_prob=0.3, noise=0.2, her_goals=2, pretrain_episodes=25),
+        }
+        if env not in base:
+            raise ConfigError(f"HacConfig.for_env: unknown env '{env}'; allowed: {list(base)}")
+        return HacConfig(**{**base[env], **overrides})
+
+
+@dataclass(frozen=True)
+class TrainConfig(_Base):
+    """One training run of HAC on an env: what `hac.train` needs."""
+
+    env: EnvConfig = field(default_factory=EnvConfig)
+    hac: HacConfig = field(default_factory=HacConfig)
+    episodes: int = 1000
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.env, EnvConfig):
+            _fail("TrainConfig", "env", self.env, "an EnvConfig")
+        if not isinstance(self.hac, HacConfig):
+            _fail("TrainConfig", "hac", self.hac, "a HacConfig")
+        _int(self, "episodes", 1)

@@ -1,0 +1,128 @@
+"""Goal-conditioned DDPG: the actor-critic of one HAC level, its losses and its update.
+
+Parameters of a level carry a leading *module* axis (1 for a plain level, one per detector module
+for CoHAC's moduled level) and critics a second leading axis of 1 or 2 (clipped double Q).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from cohac_jax.networks import Actor, Critic
+
+
+@struct.dataclass
+class Transition:
+    obs: jax.Array
+    action: jax.Array
+    reward: jax.Array
+    next_obs: jax.Array
+    goal: jax.Array
+    terminal: jax.Array
+
+
+@struct.dataclass
+class ActorCritic:
+    """One module's actor-critic: params and optimiser states (targets are None when off)."""
+
+    actor: dict
+    critic: dict  # leading axis n_critics
+    actor_opt: optax.OptState
+    critic_opt: optax.OptState
+    target_actor: dict | None = None
+    target_critic: dict | None = None
+
+
+@dataclass(frozen=True)
+class LevelNets:
+    """Static description of one level's networks and its DDPG update."""
+
+    obs_dim: int
+    goal_dim: int
+    action_dim: int
+    half_range: tuple[float, ...]
+    offset: tuple[float, ...]
+    hidden: tuple[int, ...]
+    q_bound: float | None  # H for HAC levels: Q and targets live in [-H, 0]
+    gamma: float
+    actor_lr: float
+    critic_lr: float
+    n_critics: int = 1
+    target_networks: bool = False
+    tau: float = 0.05
+
+    @property
+    def actor(self) -> Actor:
+        return Actor(self.hidden, self.action_dim)
+
+    @property
+    def critic(self) -> Critic:
+        return Critic(self.hidden, self.q_bound)
+
+    @property
+    def actor_tx(self) -> optax.GradientTransformation:
+        return optax.adam(self.actor_lr)
+
+    @property
+    def critic_tx(self) -> optax.GradientTransformation:
+        return optax.adam(self.critic_lr)
+
+    # --- forward passes ---------------------------------------------------------------------
+    def act(self, actor_params: dict, obs: jax.Array, goal: jax.Array) -> jax.Array:
+        hr, off = jnp.asarray(self.half_range, jnp.float32), jnp.asarray(self.offset, jnp.float32)
+        return self.actor.apply(actor_params, obs, goal, hr, off)
+
+    def q(self, critic_params: dict, obs: jax.Array, action: jax.Array, goal: jax.Array) -> jax.Array:
+        """Q of every critic: shape (n_critics, ...)."""
+        return jax.vmap(lambda p: self.critic.apply(p, obs, action, goal))(critic_params)
+
+    # --- init -------------------------------------------------------------------------------
+    def init(self, key: jax.Array) -> ActorCritic:
+        ka, kc = jax.random.split(key)
+        o, g, a = jnp.zeros(self.obs_dim), jnp.zeros(self.goal_dim), jnp.zeros(self.action_dim)
+        hr, off = jnp.ones(self.action_dim), jnp.zeros(self.action_dim)
+        actor = self.actor.init(ka, o, g, hr, off)
+        critic = jax.vmap(lambda k: self.critic.init(k, o, a, g))(jax.random.split(kc, self.n_critics))
+        targets = (actor, critic) if self.target_networks else (None, None)
+        return ActorCritic(actor, critic, self.actor_tx.init(actor), self.critic_tx.init(critic), *targets)
+
+    # --- losses -----------------------------------------------------------------------------
+    def td_target(self, ac: ActorCritic, batch: Transition) -> jax.Array:
+        actor = ac.target_actor if self.target_networks else ac.actor
+        critic = ac.target_critic if self.target_networks else ac.critic
+        next_a = self.act(actor, batch.next_obs, batch.goal)
+        next_q = jnp.min(self.q(critic, batch.next_obs, next_a, batch.goal), axis=0)
+        y = batch.reward + self.gamma * (1.0 - batch.terminal) * next_q
+        if self.q_bound is not None:
+            y = jnp.clip(y, -self.q_bound, 0.0)
+        return jax.lax.stop_gradient(y)
+
+    def critic_loss(self, critic: dict, batch: Transition, y: jax.Array) -> jax.Array:
+        q = self.q(critic, batch.obs, batch.action, batch.goal)
+        return jnp.mean(jnp.sum((q - y[None]) ** 2, axis=0))
+
+    def actor_loss(self, actor: dict, critic: dict, batch: Transition) -> jax.Array:
+        a = self.act(actor, batch.obs, batch.goal)
+        return -jnp.mean(self.q(critic, batch.obs, a, batch.goal)[0])
+
+    # --- one minibatch update: critic, then actor (as in HAC) --------------------------------
+    def update(self, ac: ActorCritic, batch: Transition) -> tuple[ActorCritic, dict]:
+        y = self.td_target(ac, batch)
+        c_loss, c_grad = jax.value_and_grad(self.critic_loss)(ac.critic, batch, y)
+        c_upd, critic_opt = self.critic_tx.update(c_grad, ac.critic_opt, ac.critic)
+        critic = optax.apply_updates(ac.critic, c_upd)
+        a_loss, a_grad = jax.value_and_grad(self.actor_loss)(ac.actor, critic, batch)
+        a_upd, actor_opt = self.actor_tx.update(a_grad, ac.actor_opt, ac.actor)
+        actor = optax.apply_updates(ac.actor, a_upd)
+        new = ac.replace(actor=actor, critic=critic, actor_opt=actor_opt, critic_opt=critic_opt)
+        if self.target_networks:
+            new = new.replace(
+                target_actor=optax.incremental_update(actor, ac.target_actor, self.tau),
+                target_critic=optax.incremental_update(critic, ac.target_critic, self.tau),
+            )
+        return new, {"critic_loss": c_loss, "actor_loss": a_loss, "q_mean": jnp.mean(y)}

@@ -1,0 +1,210 @@
+"""HAC mechanisms on hand-checkable cases, batch independence, and a learning smoke test."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cohac_jax import hac as H
+from cohac_jax import replay
+from cohac_jax.config import ConfigError, EnvConfig, HacConfig, TrainConfig
+from cohac_jax.envs import mode_params, within
+from cohac_jax.envs.pendulum import Pendulum
+
+TINY = dict(hidden=(16,), batch_size=32, updates_per_episode=2, buffer_episodes=2)
+
+
+def episode(env, cfg, seed=0, train=True):
+    """One episode of one run: (core, rows) without the batch axis."""
+    hac = H.build(env, cfg)
+    agent = jax.vmap(lambda k: H.init_agent(hac, k))(jax.random.PRNGKey(seed)[None])
+    params = jax.vmap(lambda m: mode_params(env.mode_table("stationary"), m))(jnp.zeros((1,), jnp.int32))
+    core, rows = jax.jit(lambda a, p, k: H.collect(hac, a, p, k, train))(
+        agent, params, jax.random.PRNGKey(seed + 1)[None]
+    )
+    squeeze = lambda t: jax.tree_util.tree_map(lambda x: x[0], t)
+    return hac, squeeze(agent), squeeze(core), squeeze(rows)
+
+
+def valid_rows(rows, n):
+    return jax.tree_util.tree_map(lambda x: np.asarray(x[:n]), rows)
+
+
+@pytest.mark.parametrize("thr, reached", [((1e3, 1e3), True), ((1e-6, 1e-6), False)])
+def test_hindsight_action_is_the_subgoal_only_when_reached(thr, reached):
+    env = Pendulum(max_actions=60, subgoal_thresholds=thr)
+    hac, _, core, rows = episode(env, HacConfig(levels=2, horizon=5, **TINY))
+    r1 = valid_rows(rows[1], int(core.n_rows[1]))
+    assert len(r1.obs) > 0
+    hit = np.asarray(within(env.project_subgoal(jnp.asarray(r1.next_obs)), jnp.asarray(r1.proposed), jnp.asarray(thr)))
+    assert bool(hit.all()) == reached and bool(hit.any()) == reached
+    np.testing.assert_allclose(r1.hindsight[hit], r1.proposed[hit])
+    np.testing.assert_allclose(r1.hindsight[~hit], env.project_subgoal(jnp.asarray(r1.next_obs[~hit])), atol=1e-6)
+
+
+def test_hindsight_goal_relabelling_rewards_and_terminals():
+    env = Pendulum(max_actions=4, end_goal_thresholds=(0.1, 0.1))
+    hac = H.build(env, HacConfig(levels=1, horizon=4, her_goals=2, **TINY))
+    R = hac.levels[0].max_rows
+    assert R == 4
+    achieved = jnp.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [3.0, 0.0]])
+    rows = H.Rows(
+        obs=jnp.zeros((R, 3)),
+        proposed=jnp.zeros((R, 1)),
+        hindsight=jnp.zeros((R, 1)),
+        next_obs=jnp.zeros((R, 3)),
+        goal=jnp.full((R, 2), 9.0),
+        achieved=achieved,
+        penalty=jnp.zeros((R,), bool),
+        seq=jnp.array([0, 0, 1, 1]),
+        module=jnp.zeros((R,), jnp.int32),
+    )
+    for seed in range(5):
+        trans, mask, _ = H.expand(hac, 0, rows, jnp.int32(4), jax.random.PRNGKey(seed))
+        trans, mask = jax.tree_util.tree_map(np.asarray, trans), np.asarray(mask)
+        assert mask.sum() == 4 * 3  # 1 hindsight-action + 2 hindsight-goal copies per row
+        hind = slice(0, 4)
+        np.testing.assert_array_equal(trans.reward[hind], -1.0)  # goal (9, 0) never reached
+        for copy in (1, 2):
+            part = slice(4 * copy, 4 * copy + 4)
+            g, r, term = trans.goal[part], trans.reward[part], trans.terminal[part]
+            for s in (slice(0, 2), slice(2, 4)):
+                # one goal per attempt sequence, taken from that sequence's achieved states
+                assert np.all(g[s] == g[s][0]) and any(np.all(g[s][0] == a) for a in np.asarray(achieved)[s])
+            # reward 0 and terminal exactly where the achieved state is within the thresholds of the goal
+            hit = np.all(np.abs(np.asarray(achieved) - g) <= 0.1, axis=-1)
+            np.testing.assert_array_equal(r, np.where(hit, 0.0, -1.0))
+            np.testing.assert_array_equal(term, hit.astype(np.float32))
+        # the last copy is always the sequence's final achieved state
+        np.testing.assert_array_equal(trans.goal[8:12], np.asarray(achieved)[[1, 1, 3, 3]])
+
+
+@pytest.mark.parametrize("thr, penalties", [((1e-6, 1e-6), 5), ((1e3, 1e3), 0)])
+def test_subgoal_testing_penalty(thr, penalties):
+    # every subgoal tested; missed ones (level 0 used all H = 5 attempts) give exactly one penalty each
+    env = Pendulum(max_actions=50, subgoal_thresholds=thr, end_goal_thresholds=(1e-6, 1e-6))
+    cfg = HacConfig(levels=2, horizon=5, subgoal_test_prob=1.0, **TINY)
+    hac, _, core, rows = episode(env, cfg)
+    n1 = int(core.n_rows[1])
+    assert n1 == 5  # the top level's H attempts
+    # missed subgoals use all 5 level-0 attempts; reached ones end each level-0 call after one step
+    assert int(core.n_rows[0]) == (25 if penalties else 5)
+    trans, mask, _ = H.expand(hac, 1, rows[1], core.n_rows[1], jax.random.PRNGKey(0))
+    pen = np.asarray(mask) & (np.asarray(trans.reward) == -5.0)
+    assert pen.sum() == penalties
+    if penalties:
+        np.testing.assert_array_equal(np.asarray(trans.terminal)[pen], 1.0)
+        np.testing.assert_allclose(np.asarray(trans.action)[pen], np.asarray(rows[1].proposed)[:n1])
+
+
+def test_lower_levels_are_greedy_under_a_subgoal_test():
+    env = Pendulum(max_actions=40)
+    for prob, greedy in ((1.0, True), (0.0, False)):
+        cfg = HacConfig(levels=2, horizon=5, subgoal_test_prob=prob, random_action_prob=1.0, **TINY)
+        hac, agent, core, rows = episode(env, cfg)
+        r0 = valid_rows(rows[0], int(core.n_rows[0]))
+        actor = jax.tree_util.tree_map(lambda x: x[0], agent.levels[0].actor)
+        pi = np.asarray(hac.levels[0].nets.act(actor, jnp.asarray(r0.obs), jnp.asarray(r0.goal)))
+        assert np.allclose(r0.proposed, pi, atol=1e-5) == greedy
+        # the top level is never under test: it explores (random actions here) in both cases
+        r1 = valid_rows(rows[1], int(core.n_rows[1]))
+        actor1 = jax.tree_util.tree_map(lambda x: x[0], agent.levels[1].actor)
+        pi1 = np.asarray(hac.levels[1].nets.act(actor1, jnp.asarray(r1.obs), jnp.asarray(r1.goal)))
+        assert not np.allclose(r1.proposed, pi1, atol=1e-3)
+
+
+def test_action_budget_stops_episodes():
+    env = Pendulum(max_actions=37, end_goal_thresholds=(1e-6, 1e-6))
+    _, _, core, _ = episode(env, HacConfig(levels=2, horizon=10, **TINY))
+    assert int(core.steps) == 37 and int(core.n_rows[0]) == 37 and not bool(core.success)
+    # training: the top level stops after H attempts (3 x 3 = 9 actions) ...
+    env = Pendulum(max_actions=50, end_goal_thresholds=(1e-6, 1e-6))
+    _, _, core, _ = episode(env, HacConfig(levels=2, horizon=3, **TINY))
+    assert int(core.steps) <= 9
+    # ... a test episode's top level keeps proposing subgoals until the budget runs out
+    _, _, core, _ = episode(env, HacConfig(levels=2, horizon=3, **TINY), train=False)
+    assert int(core.steps) == 50
+
+
+def test_critic_values_and_targets_stay_in_minus_h_to_zero():
+    env = Pendulum(max_actions=50)
+    cfg = HacConfig(levels=2, horizon=5, **TINY)
+    hac = H.build(env, cfg)
+    nets = hac.levels[1].nets
+    ac = nets.init(jax.random.PRNGKey(0))
+    # huge inputs and weights push the pre-activation to both extremes
+    big = jax.tree_util.tree_map(lambda x: x * 50.0, ac.critic)
+    x = jax.random.normal(jax.random.PRNGKey(1), (256, 3)) * 100
+    a = jax.random.normal(jax.random.PRNGKey(2), (256, 2)) * 100
+    g = jax.random.normal(jax.random.PRNGKey(3), (256, 2)) * 100
+    for params in (ac.critic, big):
+        q = np.asarray(nets.q(params, x, a, g))
+        assert q.min() >= -5.0 and q.max() <= 0.0
+    q0 = np.asarray(nets.q(ac.critic, x[:4] * 0, a[:4] * 0, g[:4] * 0))
+    np.testing.assert_allclose(q0, -0.067, atol=0.02)  # HAC's q_init
+    from cohac_jax.ddpg import Transition
+
+    batch = Transition(x, a, jnp.full((256,), -1.0), x, g, jnp.zeros((256,)))
+    y = np.asarray(nets.td_target(ac.replace(critic=big), batch))
+    assert y.min() >= -5.0 and y.max() <= 0.0
+
+
+def test_replay_rings_wrap_and_stay_separate():
+    buf = replay.init({"x": jnp.zeros(())}, capacity=5, n_buffers=2)
+    buf = replay.add(buf, {"x": jnp.arange(3.0)}, jnp.ones(3, bool))
+    assert buf.ptr.tolist() == [3, 0] and buf.size.tolist() == [3, 0]
+    rows = {"x": jnp.arange(10.0, 16.0)}
+    buf = replay.add(buf, rows, jnp.array([1, 1, 0, 1, 1, 1], bool), jnp.array([0, 0, 0, 1, 0, 1]))
+    # ring 0 got 10, 11, 14 after 0, 1, 2: wraps to [14, 1, 2, 10, 11]; ring 1 got 13, 15
+    assert np.asarray(buf.data["x"][0]).tolist() == [14.0, 1.0, 2.0, 10.0, 11.0]
+    assert np.asarray(buf.data["x"][1])[:2].tolist() == [13.0, 15.0]
+    assert buf.ptr.tolist() == [1, 2] and buf.size.tolist() == [5, 2]
+    batch = replay.sample(buf, jax.random.PRNGKey(0), 64, 1)
+    assert set(np.asarray(batch["x"]).tolist()) == {13.0, 15.0}
+
+
+def small_config(episodes=3, **hac):
+    return TrainConfig(
+        env=EnvConfig(modes="stationary", max_actions=100),
+        hac=HacConfig(levels=2, horizon=10, **{**TINY, **hac}),
+        episodes=episodes,
+    )
+
+
+def test_batch_runs_are_independent_and_deterministic():
+    cfg = small_config()
+    _, batch = H.train(cfg, [3, 4, 5, 6])
+    _, alone = H.train(cfg, [5])
+    _, again = H.train(cfg, [3, 4, 5, 6])
+    for k in ("length", "success", "rows_0", "rows_1", "critic_loss_0", "critic_loss_1"):
+        np.testing.assert_allclose(np.asarray(batch[k])[:, 2], np.asarray(alone[k])[:, 0], rtol=1e-5, atol=1e-6)
+        np.testing.assert_array_equal(np.asarray(batch[k]), np.asarray(again[k]))
+    assert not np.array_equal(np.asarray(batch["length"])[:, 0], np.asarray(batch["length"])[:, 1]) or not np.allclose(
+        np.asarray(batch["critic_loss_0"])[:, 0], np.asarray(batch["critic_loss_0"])[:, 1]
+    )
+
+
+@pytest.mark.parametrize(
+    "field, value",
+    [
+        ("levels", 0),
+        ("horizon", 0),
+        ("gamma", 1.5),
+        ("hidden", (0,)),
+        ("subgoal_test_prob", -0.1),
+        ("batch_size", 0),
+        ("double_q", "yes"),
+    ],
+)
+def test_bad_hac_config_is_rejected(field, value):
+    with pytest.raises(ConfigError, match=field):
+        HacConfig(**{field: value})
+
+
+def test_bad_env_config_is_rejected():
+    with pytest.raises(ConfigError, match="name"):
+        EnvConfig(name="cartpole")
+    with pytest.raises(ConfigError, match="switch_every"):
+        EnvConfig(switch_every=0)
+    with pytest.raises(ConfigError, match="modes"):
+        EnvConfig(modes="heavy")

@@ -19,9 +19,8 @@ def episode(env, cfg, seed=0, train=True):
     hac = H.build(env, cfg)
     agent = jax.vmap(lambda k: H.init_agent(hac, k))(jax.random.PRNGKey(seed)[None])
     params = jax.vmap(lambda m: mode_params(env.mode_table("stationary"), m))(jnp.zeros((1,), jnp.int32))
-    core, rows = jax.jit(lambda a, p, k: H.collect(hac, a, p, k, train))(
-        agent, params, jax.random.PRNGKey(seed + 1)[None]
-    )
+    ep = jax.jit(lambda a, p, k: H.collect(hac, a, p, k, train))(agent, params, jax.random.PRNGKey(seed + 1)[None])
+    core, rows = ep.core, ep.rows
     squeeze = lambda t: jax.tree_util.tree_map(lambda x: x[0], t)
     return hac, squeeze(agent), squeeze(core), squeeze(rows)
 

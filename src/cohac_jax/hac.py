@@ -19,10 +19,9 @@ an oracle); plain levels always use module 0.
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 from functools import partial
-from typing import Any
+from typing import Any, Protocol
 
 import jax
 import jax.numpy as jnp
@@ -49,6 +48,9 @@ class Level:
     end_goal_level: bool  # top level: goal space is the end-goal space
     max_rows: int  # attempts one episode can record at this level
     n_modules: int = 1
+    context_dim: int = 0  # extra input appended to the state (the onehot agent's true mode)
+    goal_input: bool = True  # False: the networks do not see the goal (flat DDPG)
+    dense: bool = False  # extrinsic dense reward, no hindsight goals (flat DDPG)
 
 
 @dataclass(frozen=True)
@@ -63,34 +65,53 @@ class Hac:
 
     def proj(self, i: int, obs: Array) -> Array:
         """State -> level i's goal space."""
-        return self.env.project_end_goal(obs) if self.levels[i].end_goal_level else self.env.project_subgoal(obs)
+        env = self.env
+        return env.project_end_goal(obs) if self.levels[i].end_goal_level else env.project_subgoal(obs)
+
+    def goal_dim(self, i: int) -> int:
+        return self.env.end_goal_dim if self.levels[i].end_goal_level else self.env.subgoal_dim
 
     def capacity(self, i: int) -> int:
         return self.cfg.buffer_episodes * self.levels[i].max_rows * self.transitions_per_row(i)
 
     def transitions_per_row(self, i: int) -> int:
+        if self.levels[i].dense:
+            return 1
         return 1 + self.cfg.her_goals + (1 if i > 0 else 0)
 
 
-def build(env: Env, cfg: HacConfig, n_modules: tuple[int, ...] | None = None) -> Hac:
-    """The level structure of an L-level agent on `env`; `n_modules[i]` actor-critics at level i."""
+def build(
+    env: Env,
+    cfg: HacConfig,
+    n_modules: tuple[int, ...] | None = None,
+    context_dims: tuple[int, ...] | None = None,
+    dense_flat: bool = False,
+) -> Hac:
+    """The level structure of an L-level agent on `env`.
+
+    `n_modules[i]` actor-critics (and replay rings) at level i; `context_dims[i]` extra inputs at level
+    i; `dense_flat` makes the single level of a 1-level agent an extrinsic-reward DDPG without goal input.
+    """
     L, H = cfg.levels, cfg.horizon
     n_modules = n_modules or (1,) * L
-    if len(n_modules) != L:
-        raise ValueError(f"n_modules has {len(n_modules)} entries for {L} levels")
+    context_dims = context_dims or (0,) * L
+    if len(n_modules) != L or len(context_dims) != L:
+        raise ValueError(f"n_modules {n_modules} / context_dims {context_dims} need {L} entries (one per level)")
+    if dense_flat and L != 1:
+        raise ValueError(f"dense_flat needs a 1-level agent, got levels={L}")
     levels = []
     for i in range(L):
         box = env.action_space if i == 0 else env.subgoal_space
         top = i == L - 1
         goal_dim = env.end_goal_dim if top else env.subgoal_dim
         nets = LevelNets(
-            obs_dim=env.obs_dim,
-            goal_dim=goal_dim,
+            obs_dim=env.obs_dim + context_dims[i],
+            goal_dim=0 if dense_flat else goal_dim,
             action_dim=box.dim,
             half_range=tuple(float(x) for x in box.half_range),
             offset=tuple(float(x) for x in box.center),
             hidden=cfg.hidden,
-            q_bound=float(H),
+            q_bound=None if dense_flat else float(H),
             gamma=cfg.gamma,
             actor_lr=cfg.actor_lr,
             critic_lr=cfg.critic_lr,
@@ -101,7 +122,20 @@ def build(env: Env, cfg: HacConfig, n_modules: tuple[int, ...] | None = None) ->
         thresholds = env.end_goal_thresholds if top else env.subgoal_thresholds
         # a training call of level i makes at most H attempts, and is called at most H^(L-1-i) times
         max_rows = min(env.max_actions, H ** (L - i))
-        levels.append(Level(nets, box.low, box.high, thresholds, top, max_rows, n_modules[i]))
+        levels.append(
+            Level(
+                nets,
+                box.low,
+                box.high,
+                thresholds,
+                top,
+                max_rows,
+                n_modules[i],
+                context_dims[i],
+                not dense_flat,
+                dense_flat,
+            )
+        )
     return Hac(env, cfg, tuple(levels))
 
 
@@ -121,6 +155,7 @@ class TrainState:
     agent: AgentState
     key: Array
     episode: Array  # training episodes done
+    tracker: PyTree = None  # context-detector state (None without one)
 
 
 @struct.dataclass
@@ -146,7 +181,7 @@ class Core:
     obs: Array
     goals: tuple[Array, ...]
     actions: tuple[Array, ...]
-    start_obs: Array  # (L, obs_dim): state at the start of each level's current attempt
+    start_obs: tuple[Array, ...]  # each level's input state at the start of its current attempt
     attempts: Array  # (L,) attempts made in each level's current call
     greedy: Array  # (L,) level acts without noise (a tested subgoal above it, or a test episode)
     next_test: Array  # (L,) the subgoal this level proposed is being tested
@@ -184,7 +219,7 @@ def init_train_state(hac: Hac, key: Array) -> TrainState:
 
 def _empty_rows(hac: Hac) -> tuple[Rows, ...]:
     out = []
-    for lv in hac.levels:
+    for i, lv in enumerate(hac.levels):
         R, n = lv.max_rows, lv.nets
         z = lambda *s, dt=jnp.float32, R=R: jnp.zeros((R, *s), dt)
         out.append(
@@ -193,8 +228,8 @@ def _empty_rows(hac: Hac) -> tuple[Rows, ...]:
                 proposed=z(n.action_dim),
                 hindsight=z(n.action_dim),
                 next_obs=z(n.obs_dim),
-                goal=z(n.goal_dim),
-                achieved=z(n.goal_dim),
+                goal=z(hac.goal_dim(i)),
+                achieved=z(hac.goal_dim(i)),
                 penalty=z(dt=bool),
                 seq=z(dt=jnp.int32),
                 module=z(dt=jnp.int32),
@@ -209,7 +244,7 @@ def init_episode(hac: Hac, env_params: PyTree, key: Array, train: bool) -> Core:
     end_goal = env.sample_end_goal(kg) if train else env.test_end_goal(kg)
     env_state = env.reset(env_params, kr, end_goal)
     obs = env.observe(env_state)
-    goals = tuple(end_goal if i == L - 1 else jnp.zeros(hac.levels[i].nets.goal_dim) for i in range(L))
+    goals = tuple(end_goal if i == L - 1 else jnp.zeros(hac.goal_dim(i)) for i in range(L))
     actions = tuple(jnp.zeros(lv.nets.action_dim) for lv in hac.levels)
     falses = jnp.zeros((L,), bool)
     ints = jnp.zeros((L,), jnp.int32)
@@ -218,7 +253,7 @@ def init_episode(hac: Hac, env_params: PyTree, key: Array, train: bool) -> Core:
         obs=obs,
         goals=goals,
         actions=actions,
-        start_obs=jnp.zeros((L, env.obs_dim)),
+        start_obs=tuple(jnp.zeros(lv.nets.obs_dim) for lv in hac.levels),
         attempts=ints,
         greedy=falses.at[L - 1].set(not train),
         next_test=falses,
@@ -250,33 +285,40 @@ def _explore(hac: Hac, i: int, key: Array, greedy_action: Array) -> Array:
     return jnp.where(jax.random.uniform(k3) < cfg.random_action_prob, uniform, noisy)
 
 
-def step(hac: Hac, agent: AgentState, env_params: PyTree, module: Array, core: Core, rows, train: bool):
-    """One primitive action of one run. `module[i]` is the module level i acts and stores with.
+def step(hac: Hac, agent: AgentState, env_params: PyTree, module: Array, context: Array, core: Core, rows, train: bool):
+    """One primitive action of one run. `module[i]` is the module level i acts and stores with;
+    `context` is appended to the state of levels with a context input.
 
     Returns the new (core, rows) and the primitive transition (obs, action, next_obs) for a detector.
     """
     L, H, cfg, env = hac.L, hac.cfg.horizon, hac.cfg, hac.env
     key, *keys = jax.random.split(core.key, 2 * L + 1)
-    goals, actions = list(core.goals), list(core.actions)
+    goals, actions, start_obs = list(core.goals), list(core.actions), list(core.start_obs)
     attempts, greedy, next_test = core.attempts, core.greedy, core.next_test
-    seq, start_obs, obs = core.seq, core.start_obs, core.obs
+    seq, obs = core.seq, core.obs
+
+    def level_input(i: int, o: Array) -> Array:
+        c = hac.levels[i].context_dim
+        return jnp.concatenate([o, context[:c]]) if c else o
 
     # 1. top-down: each level that needs an action chooses one; a new subgoal opens a call below it
     for i in reversed(range(L)):
+        lv = hac.levels[i]
         if i < L - 1:
             new_call = core.need[i + 1]
             goals[i] = jnp.where(new_call, actions[i + 1], goals[i])
             attempts = attempts.at[i].set(jnp.where(new_call, 0, attempts[i]))
             greedy = greedy.at[i].set(jnp.where(new_call, next_test[i + 1] | (not train), greedy[i]))
             seq = seq.at[i].add(new_call.astype(jnp.int32))
-        nets = hac.levels[i].nets
-        a = nets.act(_module_params(agent.levels[i].actor, module[i]), obs, goals[i])
+        x = level_input(i, obs)
+        g = goals[i] if lv.goal_input else goals[i][:0]
+        a = lv.nets.act(_module_params(agent.levels[i].actor, module[i]), x, g)
         if train:
             a = jnp.where(greedy[i], a, _explore(hac, i, keys[2 * i], a))
             test_it = greedy[i] | (jax.random.uniform(keys[2 * i + 1]) < cfg.subgoal_test_prob)
             next_test = next_test.at[i].set(jnp.where(core.need[i], test_it, next_test[i]))
         actions[i] = jnp.where(core.need[i], a, actions[i])
-        start_obs = start_obs.at[i].set(jnp.where(core.need[i], obs, start_obs[i]))
+        start_obs[i] = jnp.where(core.need[i], x, start_obs[i])
 
     # 2. the primitive action
     env_state = env.step(env_params, core.env_state, actions[0])
@@ -306,7 +348,7 @@ def step(hac: Hac, agent: AgentState, env_params: PyTree, module: Array, core: C
                 obs=start_obs[i],
                 proposed=actions[i],
                 hindsight=hindsight,
-                next_obs=next_obs,
+                next_obs=level_input(i, next_obs),
                 goal=goals[i],
                 achieved=hac.proj(i, next_obs),
                 penalty=(i > 0) & next_test[i] & maxed_below,
@@ -324,20 +366,20 @@ def step(hac: Hac, agent: AgentState, env_params: PyTree, module: Array, core: C
         completes = end_i
         ended.append(end_i)
     ended = jnp.stack(ended)
-    n_rows = core.n_rows + (jnp.concatenate([jnp.ones((1,), bool), ended[:-1]]) & train).astype(jnp.int32)
+    finished_below = jnp.concatenate([jnp.ones((1,), bool), ended[:-1]])  # level i finished an attempt
 
     new = Core(
         env_state=env_state,
         obs=next_obs,
         goals=tuple(goals),
         actions=tuple(actions),
-        start_obs=start_obs,
+        start_obs=tuple(start_obs),
         attempts=attempts,
         greedy=greedy,
         next_test=next_test,
-        need=jnp.concatenate([jnp.ones((1,), bool), ended[:-1]]),
+        need=finished_below,
         seq=seq,
-        n_rows=n_rows,
+        n_rows=core.n_rows + (finished_below & train).astype(jnp.int32),
         steps=steps,
         done=ended[L - 1],
         success=core.success | achieved[L - 1],
@@ -351,28 +393,107 @@ def step(hac: Hac, agent: AgentState, env_params: PyTree, module: Array, core: C
 # ----------------------------------------------------------------------------------------------
 # One episode for a batch of runs
 # ----------------------------------------------------------------------------------------------
-ModuleFn = Callable[[PyTree, tuple], tuple[PyTree, Array]]
+class Tracker(Protocol):
+    """What HAC needs of a context detector (single-run functions; `collect` vmaps them)."""
+
+    n_modules: int
+    window: int  # primitive transitions per detector window
+
+    def observe(self, state: PyTree, obs: Array, action: Array, next_obs: Array, valid: Array) -> PyTree: ...
+
+    def window_full(self, state: PyTree) -> Array: ...
+
+    def update(self, state: PyTree, key: Array) -> PyTree: ...
+
+    def active(self, state: PyTree) -> Array: ...
+
+    def window_record(self, state: PyTree) -> dict[str, Array]: ...
 
 
-def collect(hac: Hac, agent: AgentState, env_params: PyTree, key: Array, train: bool, modules: Array | None = None):
+@struct.dataclass
+class Episode:
+    core: Core  # final per-run episode state (steps, success, n_rows, ...)
+    rows: tuple  # per level Rows (training episodes only)
+    tracker: PyTree  # detector state after the episode (None without one)
+    usage: Array  # (runs, n_modules) primitive steps the moduled level spent in each module
+    windows: PyTree  # per-run log of the detector windows closed in this episode (None without one)
+    n_windows: Array  # (runs,)
+
+
+def collect(
+    hac: Hac,
+    agent: AgentState,
+    env_params: PyTree,
+    key: Array,
+    train: bool,
+    modules: Array | None = None,
+    context: Array | None = None,
+    tracker: Tracker | None = None,
+    tracker_state: PyTree = None,
+    moduled_level: int = 0,
+    learn_tracker: bool = True,
+) -> Episode:
     """Run one episode for every run of the batch (leading axis of all inputs).
 
-    `modules` (runs, L) fixes the module each level uses this episode (0 for plain HAC; the true mode
-    for an oracle). Returns (core, rows): final per-run episode state and the recorded rows.
+    `modules` (runs, L) fixes the module each level uses (0 for plain HAC; the true mode for an
+    oracle). With a `tracker`, the moduled level follows the detector's active module step by step; the
+    detector scores every primitive transition, and (when `learn_tracker`) closes its windows inside
+    the loop: the window update runs under a batch-level `cond`, so it costs nothing on steps where
+    no run's window is full.
     """
     runs = key.shape[0]
     modules = jnp.zeros((runs, hac.L), jnp.int32) if modules is None else modules
+    context = jnp.zeros((runs, 0)) if context is None else context
+    n_mod = hac.levels[moduled_level].n_modules
     core = jax.vmap(lambda p, k: init_episode(hac, p, k, train))(env_params, key)
     rows = jax.vmap(lambda _: _empty_rows(hac))(jnp.arange(runs)) if train else tuple(() for _ in hac.levels)
+    usage = jnp.zeros((runs, n_mod), jnp.int32)
+    if tracker is not None and learn_tracker:
+        W = hac.env.max_actions // tracker.window + 2  # windows one episode can close
+        example = tracker.window_record(jax.tree_util.tree_map(lambda x: x[0], tracker_state))
+        windows = jax.tree_util.tree_map(lambda x: jnp.zeros((runs, W, *jnp.shape(x)), jnp.result_type(x)), example)
+    else:
+        windows = None
+    tkeys = jax.vmap(lambda k: jax.random.fold_in(k, 1))(key)
+
+    def current_modules(ts):
+        return modules if tracker is None else modules.at[:, moduled_level].set(jax.vmap(tracker.active)(ts))
 
     def body(carry):
-        core, rows = carry
-        core, rows, _ = jax.vmap(lambda a, p, m, c, r: step(hac, a, p, m, c, r, train))(
-            agent, env_params, modules, core, rows
-        )
-        return core, rows
+        core, rows, ts, usage, windows, n_windows, it = carry
+        running = ~core.done
+        mods = current_modules(ts)
+        usage = usage + jax.nn.one_hot(mods[:, moduled_level], n_mod, dtype=jnp.int32) * running[:, None]
+        core, rows, (o, a, o2) = jax.vmap(lambda *x: step(hac, *x, train))(agent, env_params, mods, context, core, rows)
+        if tracker is not None:
+            ts = jax.vmap(tracker.observe)(ts, o, a, o2, running)
+            if learn_tracker:
+                full = jax.vmap(tracker.window_full)(ts)
 
-    return jax.lax.while_loop(lambda c: jnp.any(~c[0].done), body, (core, rows))
+                def close_windows(args):
+                    ts, windows, n_windows = args
+                    ks = jax.vmap(lambda k: jax.random.fold_in(k, it))(tkeys)
+                    upd = jax.vmap(tracker.update)(ts, ks)
+                    pick = lambda n, o: jnp.where(full.reshape((-1,) + (1,) * (n.ndim - 1)), n, o)
+                    ts = jax.tree_util.tree_map(pick, upd, ts)
+                    rec = jax.vmap(tracker.window_record)(ts)
+                    idx = jnp.where(full, n_windows, windows_cap)
+                    windows = jax.tree_util.tree_map(
+                        lambda w, r: jax.vmap(lambda wi, ri, ii: wi.at[ii].set(ri, mode="drop"))(w, r, idx),
+                        windows,
+                        rec,
+                    )
+                    return ts, windows, n_windows + full.astype(jnp.int32)
+
+                ts, windows, n_windows = jax.lax.cond(
+                    jnp.any(full), close_windows, lambda args: args, (ts, windows, n_windows)
+                )
+        return core, rows, ts, usage, windows, n_windows, it + 1
+
+    windows_cap = 0 if windows is None else jax.tree_util.tree_leaves(windows)[0].shape[1]
+    init = (core, rows, tracker_state, usage, windows, jnp.zeros((runs,), jnp.int32), jnp.zeros((), jnp.int32))
+    core, rows, ts, usage, windows, n_windows, _ = jax.lax.while_loop(lambda c: jnp.any(~c[0].done), body, init)
+    return Episode(core, rows, ts, usage, windows, n_windows)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -386,31 +507,27 @@ def expand(hac: Hac, i: int, rows: Rows, n_rows: Array, key: Array):
     lv, cfg = hac.levels[i], hac.cfg
     R, n, thr = lv.max_rows, cfg.her_goals, jnp.asarray(lv.thresholds)
     valid = jnp.arange(R) < n_rows
-    reward = lambda ach, g: jnp.where(within(ach, g, thr), 0.0, -1.0)
-    terminal = lambda ach, g: within(ach, g, thr).astype(jnp.float32)
+    reached = lambda ach, g: within(ach, g, thr).astype(jnp.float32)
+    net_goal = (lambda g: g) if lv.goal_input else (lambda g: g[..., :0])
+
+    if lv.dense:
+        # flat DDPG: the env's extrinsic reward; the episode's end (the goal region) is terminal
+        raw_next = rows.next_obs[:, : hac.env.obs_dim]
+        r = hac.env.dense_reward(raw_next, rows.hindsight, rows.goal)
+        t = Transition(
+            rows.obs, rows.hindsight, r, rows.next_obs, net_goal(rows.goal), reached(rows.achieved, rows.goal)
+        )
+        return t, valid, rows.module
 
     # hindsight action transitions, with the level's own goal
-    hind = Transition(
-        rows.obs,
-        rows.hindsight,
-        reward(rows.achieved, rows.goal),
-        rows.next_obs,
-        rows.goal,
-        terminal(rows.achieved, rows.goal),
-    )
-    parts, masks = [hind], [valid]
+    term = reached(rows.achieved, rows.goal)
+    parts = [Transition(rows.obs, rows.hindsight, term - 1.0, rows.next_obs, rows.goal, term)]
+    masks = [valid]
 
     # subgoal-testing penalty: the proposed subgoal, -H, terminal
     if i > 0:
-        pen = Transition(
-            rows.obs,
-            rows.proposed,
-            jnp.full((R,), -float(cfg.horizon)),
-            rows.next_obs,
-            rows.goal,
-            jnp.ones((R,)),
-        )
-        parts.append(pen)
+        penalty = jnp.full((R,), -float(cfg.horizon))
+        parts.append(Transition(rows.obs, rows.proposed, penalty, rows.next_obs, rows.goal, jnp.ones((R,))))
         masks.append(valid & rows.penalty)
 
     # hindsight goals: per attempt sequence, (n - 1) achieved states at random plus the last one;
@@ -420,33 +537,20 @@ def expand(hac: Hac, i: int, rows: Rows, n_rows: Array, key: Array):
     seq_start = jnp.cumsum(seq_len) - seq_len
     u = jax.random.uniform(key, (R, n))
     k = jnp.arange(n)
-    for_seq = jnp.where(
-        k[None] == n - 1, seq_len[:, None] - 1, jnp.floor(u * seq_len[:, None]).astype(jnp.int32)
-    )  # (R, n) offsets per sequence
+    offset = jnp.where(k[None] == n - 1, seq_len[:, None] - 1, jnp.floor(u * seq_len[:, None]).astype(jnp.int32))
     n_goals = jnp.minimum(n, seq_len)  # a short sequence gets fewer goals (len - 1 random + last)
     goal_ok = (k[None] == n - 1) | (k[None] < n_goals[:, None] - 1)
     rseq = jnp.clip(rows.seq, 0, R - 1)
-    goal_idx = seq_start[rseq][:, None] + for_seq[rseq]  # (R, n)
+    goal_idx = seq_start[rseq][:, None] + offset[rseq]  # (R, n)
     her_goal = rows.achieved[jnp.clip(goal_idx, 0, R - 1)]  # (R, n, goal_dim)
     for j in range(n):
         g = her_goal[:, j]
-        parts.append(
-            Transition(
-                rows.obs,
-                rows.hindsight,
-                reward(rows.achieved, g),
-                rows.next_obs,
-                g,
-                terminal(rows.achieved, g),
-            )
-        )
+        term = reached(rows.achieved, g)
+        parts.append(Transition(rows.obs, rows.hindsight, term - 1.0, rows.next_obs, g, term))
         masks.append(valid & goal_ok[rseq, j])
 
     cat = lambda *xs: jnp.concatenate(xs, axis=0)
-    trans = jax.tree_util.tree_map(cat, *parts)
-    mask = cat(*masks)
-    module = jnp.tile(rows.module, len(parts))
-    return trans, mask, module
+    return jax.tree_util.tree_map(cat, *parts), cat(*masks), jnp.tile(rows.module, len(parts))
 
 
 def store(hac: Hac, agent: AgentState, rows: tuple[Rows, ...], n_rows: Array, key: Array) -> AgentState:
@@ -500,10 +604,46 @@ def learn(hac: Hac, agent: AgentState, trains: tuple[Array, ...], key: Array) ->
 # ----------------------------------------------------------------------------------------------
 # Episodes and compiled programs
 # ----------------------------------------------------------------------------------------------
-def train_episode(hac: Hac, state: TrainState, env_params: PyTree, modules: Array | None = None):
+@dataclass(frozen=True)
+class Wiring:
+    """How an agent feeds its levels (static): the source of the moduled level's module id and the
+    extra inputs. Plain HAC: all defaults."""
+
+    tracker: Tracker | None = None  # a context detector chooses the moduled level's module
+    moduled_level: int = 0
+    oracle: bool = False  # the true mode chooses the moduled level's module
+    onehot_levels: tuple[int, ...] = ()  # levels whose input gets a one-hot of the true mode
+    n_modes: int = 1
+
+
+def _inputs(hac: Hac, wiring: Wiring, true_mode: Array):
+    """Per-run module ids (runs, L) and context (runs, C) for an episode in mode `true_mode` (runs,)."""
+    runs = true_mode.shape[0]
+    modules = jnp.zeros((runs, hac.L), jnp.int32)
+    if wiring.oracle:
+        modules = modules.at[:, wiring.moduled_level].set(true_mode)
+    c = wiring.n_modes if wiring.onehot_levels else 0
+    context = jax.nn.one_hot(true_mode, wiring.n_modes)[:, :c]
+    return modules, context
+
+
+def train_episode(hac: Hac, wiring: Wiring, state: TrainState, env_params: PyTree, true_mode: Array):
     """One training episode of every run (batched state): collect, store, learn."""
     keys = jax.vmap(lambda k: jax.random.split(k, 4))(state.key)
-    core, rows = collect(hac, state.agent, env_params, keys[:, 0], train=True, modules=modules)
+    modules, context = _inputs(hac, wiring, true_mode)
+    ep = collect(
+        hac,
+        state.agent,
+        env_params,
+        keys[:, 0],
+        True,
+        modules,
+        context,
+        wiring.tracker,
+        state.tracker,
+        wiring.moduled_level,
+    )
+    core, rows = ep.core, ep.rows
     agent = jax.vmap(lambda a, r, n, k: store(hac, a, r, n, k))(state.agent, rows, core.n_rows, keys[:, 1])
     pre = state.episode < hac.cfg.pretrain_episodes  # (runs,)
 
@@ -521,17 +661,47 @@ def train_episode(hac: Hac, state: TrainState, env_params: PyTree, modules: Arra
     metrics = {
         "success": core.success,
         "length": core.steps,
+        "true_mode": true_mode,
+        "usage": ep.usage,
         **{f"rows_{i}": core.n_rows[:, i] for i in range(hac.L)},
         **{f"buffer_{i}": agent.buffers[i].size.sum(axis=-1) for i in range(hac.L)},
+        **{f"reached_{i}": _subgoal_hit_rate(hac, i, rows[i], core.n_rows[:, i]) for i in range(1, hac.L)},
         **losses,
     }
-    return TrainState(agent, keys[:, 3], state.episode + 1), metrics
+    if wiring.tracker is not None:
+        metrics["windows"] = ep.windows
+        metrics["n_windows"] = ep.n_windows
+    return state.replace(agent=agent, tracker=ep.tracker, key=keys[:, 3], episode=state.episode + 1), metrics
 
 
-def test_episode(hac: Hac, agent: AgentState, env_params: PyTree, key: Array, modules: Array | None = None):
-    """One greedy episode of every run: nothing stored, nothing learned."""
-    core, _ = collect(hac, agent, env_params, key, train=False, modules=modules)
-    return {"success": core.success, "length": core.steps}
+def _subgoal_hit_rate(hac: Hac, i: int, rows: Rows, n_rows: Array) -> Array:
+    """Fraction of level i's subgoals that level i - 1 reached this episode (batched over runs)."""
+    thr = jnp.asarray(hac.levels[i - 1].thresholds)
+    hit = within(hac.env.project_subgoal(rows.next_obs[..., : hac.env.obs_dim]), rows.proposed, thr)
+    valid = jnp.arange(hac.levels[i].max_rows)[None] < n_rows[:, None]
+    return jnp.sum(hit & valid, axis=1) / jnp.maximum(n_rows, 1)
+
+
+def test_episode(
+    hac: Hac, wiring: Wiring, agent: AgentState, tracker_state: PyTree, env_params: PyTree, key: Array, true_mode: Array
+):
+    """One greedy episode of every run: nothing stored, nothing learned. The detector (if any) scores
+    and switches but does not train; its state is returned so a test phase can thread it."""
+    modules, context = _inputs(hac, wiring, true_mode)
+    ep = collect(
+        hac,
+        agent,
+        env_params,
+        key,
+        False,
+        modules,
+        context,
+        wiring.tracker,
+        tracker_state,
+        wiring.moduled_level,
+        learn_tracker=False,
+    )
+    return ep.tracker, {"success": ep.core.success, "length": ep.core.steps, "usage": ep.usage}
 
 
 def _env_params_for(hac: Hac, mode_set: str, modes: Array) -> PyTree:
@@ -540,21 +710,21 @@ def _env_params_for(hac: Hac, mode_set: str, modes: Array) -> PyTree:
 
 @partial(jax.jit, static_argnums=(0, 2, 3), donate_argnums=(1,))
 def train_chunk(hac: Hac, state: TrainState, n_episodes: int, mode_set: str, modes: Array):
-    """`n_episodes` training episodes for every run; `modes` (runs, n_episodes) is each episode's mode."""
+    """Plain HAC: `n_episodes` training episodes per run; `modes` (runs, n_episodes) each episode's mode."""
 
     def body(s, m):
-        return train_episode(hac, s, _env_params_for(hac, mode_set, m))
+        return train_episode(hac, Wiring(), s, _env_params_for(hac, mode_set, m), m)
 
     return jax.lax.scan(body, state, modes.T)
 
 
 @partial(jax.jit, static_argnums=(0, 3, 4))
 def evaluate(hac: Hac, agent: AgentState, key: Array, n_episodes: int, mode_set: str, modes: Array):
-    """`n_episodes` greedy test episodes per run, in mode `modes` (runs,); metrics (n_episodes, runs)."""
+    """Plain HAC: `n_episodes` greedy test episodes per run in mode `modes` (runs,); metrics (n_episodes, runs)."""
     params = _env_params_for(hac, mode_set, modes)
 
     def body(_, k):
-        return None, test_episode(hac, agent, params, k)
+        return None, test_episode(hac, Wiring(), agent, None, params, k, modes)[1]
 
     keys = jax.vmap(lambda k: jax.random.split(k, n_episodes))(key).swapaxes(0, 1)
     return jax.lax.scan(body, None, keys)[1]

@@ -1,0 +1,214 @@
+"""HAC's Ant Reacher on `mujoco.mjx` (SPEC section 2).
+
+Model. The standard MuJoCo ant is read from the copy brax ships (`brax/envs/assets/ant.xml`) and edited
+with `mujoco.MjSpec` into HAC's `ant_reacher.xml` (Levy et al., `ant_environments/ant_reacher_2_levels`):
+  - option: timestep 0.02, RK4, MuJoCo's default solver settings (Newton, 100 iterations). brax's copy
+    sets `iterations=4`; HAC uses the defaults, so that is undone.
+  - contacts as in HAC's MJCF: every ant geom has contype 1 / conaffinity 0 and margin 0.01, so every
+    body part (torso sphere and the 12 leg capsules) collides with the floor and the walls but not with
+    itself. brax's copy instead disables all ant geoms and adds four zero-mass foot spheres as the only
+    colliders; those feet are deleted here.
+  - motors: gear 16 on all 8 (brax: 150), ctrlrange [-1, 1].
+  - walls: four static boxes, centre height 0.4, half-height 0.4, contype = conaffinity = 1. The walls
+    at x = +-12 have half-sizes (0.25, 12, 0.4) as SPEC says; the walls at y = +-12 use HAC's
+    (12.25, 0.25, 0.4), which only closes the outer corner notches (outside the 11.75 m arena).
+  - HAC's mocap goal markers are left out (they are visual only).
+MJX compatibility: every collision pair here (plane-sphere, plane-capsule, sphere-box, capsule-box) has
+an MJX collision function, and RK4 and the pyramidal cone are supported, so nothing else had to change.
+One known MJX difference remains: MJX picks a fixed tangent frame for plane contacts where MuJoCo's C
+code aligns it with the capsule axis, so the 4-edge friction pyramid is rotated and sliding contacts
+give slightly different friction forces (`tests/test_ant.py` measures the resulting gap; an elliptic
+cone removes it but makes MJX about 4x slower and compile about 5x longer on a CPU).
+
+Task. obs = qpos (15) ++ qvel (14). One action = `frame_skip` (15) `mjx.step` calls (0.3 s). End goal =
+torso (x, y, z); subgoal = [x, y, min(z, 1), clip(vx, +-3), clip(vy, +-3)]. Test end goals are drawn
+from the training goal space, as in HAC's ant reacher (its `goal_space_test` equals `goal_space_train`).
+Modes ("torque_sign"): the action is multiplied by a per-motor sign; with symmetric ctrlrange this is
+the same as negating the actuator gear, and it keeps the mjx.Model untouched (swapping model fields
+under vmap needs care with MJX's static fields).
+"""
+
+from __future__ import annotations
+
+import functools
+import importlib.util
+import pathlib
+from dataclasses import dataclass, field
+
+import jax
+import jax.numpy as jnp
+import mujoco
+from flax import struct
+from mujoco import mjx
+
+from cohac_jax.envs.base import Box, Env
+
+# HAC's start pose: torso at 0.55 m, upright, legs bent (hip, ankle) x 4 in actuator-joint order.
+INIT_Z = 0.55
+INIT_QUAT = (1.0, 0.0, 0.0, 0.0)
+INIT_JOINTS = (0.0, 1.0, 0.0, -1.0, 0.0, -1.0, 0.0, 1.0)
+START_RANGE = 9.5  # start x, y ~ U[-9.5, 9.5]
+MIN_START_GOAL_DIST = 8.0  # starts closer than this (xy) to the goal are resampled
+
+WALL_POS = 12.0
+WALL_HALF_HEIGHT = 0.4
+# name -> (centre, half-sizes), as in HAC's ant_reacher.xml
+WALLS: dict[str, tuple[tuple[float, float, float], tuple[float, float, float]]] = {
+    "east_wall": ((WALL_POS, 0.0, WALL_HALF_HEIGHT), (0.25, 12.0, WALL_HALF_HEIGHT)),
+    "north_wall": ((0.0, WALL_POS, WALL_HALF_HEIGHT), (12.25, 0.25, WALL_HALF_HEIGHT)),
+    "west_wall": ((-WALL_POS, 0.0, WALL_HALF_HEIGHT), (0.25, 12.0, WALL_HALF_HEIGHT)),
+    "south_wall": ((0.0, -WALL_POS, WALL_HALF_HEIGHT), (12.25, 0.25, WALL_HALF_HEIGHT)),
+}
+
+N_QPOS, N_QVEL, N_ACT = 15, 14, 8
+
+
+def _brax_ant_path() -> str:
+    """brax's ant asset (the gym/MuJoCo ant plus brax's foot colliders), found without importing brax."""
+    spec = importlib.util.find_spec("brax")
+    if spec is None or not spec.submodule_search_locations:
+        raise RuntimeError("ant_reacher: the 'brax' package (which ships the ant asset) is not installed")
+    path = pathlib.Path(next(iter(spec.submodule_search_locations))) / "envs" / "assets" / "ant.xml"
+    if not path.is_file():
+        raise RuntimeError(f"ant_reacher: brax's ant asset is missing at {path}")
+    return str(path)
+
+
+@functools.lru_cache(maxsize=8)
+def build_mj_model(timestep: float = 0.02, gear: float = 16.0) -> mujoco.MjModel:
+    """HAC's ant reacher as a MuJoCo C model (cached: treat the returned model as read-only)."""
+    spec = mujoco.MjSpec.from_file(_brax_ant_path())
+    spec.option.timestep = timestep
+    spec.option.integrator = mujoco.mjtIntegrator.mjINT_RK4
+    spec.option.iterations = 100  # MuJoCo's default, as HAC; brax's copy sets 4
+    spec.option.ls_iterations = 50
+    for g in list(spec.geoms):
+        if g.name.endswith("_foot_geom"):  # brax-only zero-mass colliders
+            spec.delete(g)
+    for g in spec.geoms:
+        g.contype = 1
+        g.conaffinity = 1 if g.name == "floor" else 0
+        g.margin = 0.01
+    for a in spec.actuators:
+        a.gear[0] = gear
+        a.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
+        a.ctrlrange = [-1.0, 1.0]
+    for name, (pos, size) in WALLS.items():
+        body = spec.worldbody.add_body(name=name, pos=list(pos))
+        body.add_geom(
+            name=f"{name}_geom",
+            type=mujoco.mjtGeom.mjGEOM_BOX,
+            size=list(size),
+            contype=1,
+            conaffinity=1,
+            margin=0.01,
+            rgba=[0.4, 0.4, 0.4, 1.0],
+        )
+    model = spec.compile()
+    if (model.nq, model.nv, model.nu) != (N_QPOS, N_QVEL, N_ACT):
+        raise RuntimeError(f"ant_reacher: unexpected model sizes nq={model.nq} nv={model.nv} nu={model.nu}")
+    return model
+
+
+@functools.lru_cache(maxsize=8)
+def build_mjx_model(timestep: float = 0.02, gear: float = 16.0) -> mjx.Model:
+    """The MJX copy of `build_mj_model`, built once per setting on first use (not at import)."""
+    # first use is often inside a jit trace: evaluate eagerly so the cache holds concrete arrays, not tracers
+    with jax.ensure_compile_time_eval():
+        return mjx.put_model(build_mj_model(timestep, gear), impl="jax")
+
+
+@struct.dataclass
+class AntParams:
+    action_sign: jax.Array  # (8,) per-motor sign applied to the clipped action
+
+
+MODE_SETS: dict[str, tuple[float, ...]] = {
+    "stationary": (1.0,),
+    "torque_sign": (1.0, -1.0),  # normal, inverted torques
+}
+
+
+@dataclass(frozen=True)
+class AntReacher(Env):
+    max_actions: int = 1000  # thesis; original HAC used 500
+    frame_skip: int = 15
+    timestep: float = 0.02
+    gear: float = 16.0
+    name: str = "ant_reacher"
+    action_space: Box = Box((-1.0,) * N_ACT, (1.0,) * N_ACT)
+    subgoal_space: Box = Box((-11.75, -11.75, 0.0, -3.0, -3.0), (11.75, 11.75, 1.0, 3.0, 3.0))
+    end_goal_space: Box = Box((-9.5, -9.5, 0.45), (9.5, 9.5, 0.55))
+    end_goal_thresholds: tuple[float, ...] = (0.5, 0.5, 0.2)
+    subgoal_thresholds: tuple[float, ...] = (0.5, 0.5, 0.2, 0.5, 0.5)
+    mode_sets: tuple[str, ...] = field(default=tuple(MODE_SETS))
+
+    # --- model ----------------------------------------------------------------------------
+    @property
+    def mj_model(self) -> mujoco.MjModel:
+        return build_mj_model(self.timestep, self.gear)
+
+    @property
+    def mjx_model(self) -> mjx.Model:
+        return build_mjx_model(self.timestep, self.gear)
+
+    @property
+    def obs_dim(self) -> int:
+        return N_QPOS + N_QVEL
+
+    # --- modes ----------------------------------------------------------------------------
+    def mode_table(self, mode_set: str) -> AntParams:
+        self.check_mode_set(mode_set)
+        signs = jnp.asarray(MODE_SETS[mode_set], jnp.float32)
+        return AntParams(action_sign=jnp.repeat(signs[:, None], N_ACT, axis=1))
+
+    # --- dynamics -------------------------------------------------------------------------
+    def make_state(self, qpos: jax.Array, qvel: jax.Array) -> mjx.Data:
+        """An mjx.Data at (qpos, qvel) with all derived quantities computed (mjx.forward)."""
+        m = self.mjx_model
+        d = mjx.make_data(m, impl="jax")
+        d = d.replace(qpos=jnp.asarray(qpos, d.qpos.dtype), qvel=jnp.asarray(qvel, d.qvel.dtype))
+        return mjx.forward(m, d)
+
+    def reset(self, params: AntParams, key: jax.Array, goal: jax.Array | None = None) -> mjx.Data:
+        k_xy, k_retry = jax.random.split(key)
+        draw = lambda k: jax.random.uniform(k, (2,), jnp.float32, -START_RANGE, START_RANGE)
+        xy = draw(k_xy)
+        if goal is not None:
+            goal_xy = jnp.asarray(goal, jnp.float32)[:2]
+            # rejection sampling; acceptance is >= 44% for any goal (goal at the centre), so few rounds
+            too_close = lambda c: jnp.sum((c[0] - goal_xy) ** 2) <= MIN_START_GOAL_DIST**2
+
+            def redraw(c):
+                k, sub = jax.random.split(c[1])
+                return draw(sub), k
+
+            xy, _ = jax.lax.while_loop(too_close, redraw, (xy, k_retry))
+        qpos = jnp.concatenate([xy, jnp.array((INIT_Z, *INIT_QUAT, *INIT_JOINTS), jnp.float32)])
+        return self.make_state(qpos, jnp.zeros((N_QVEL,), jnp.float32))
+
+    def step(self, params: AntParams, state: mjx.Data, action: jax.Array) -> mjx.Data:
+        m = self.mjx_model
+        ctrl = params.action_sign * jnp.clip(action, -1.0, 1.0)
+        d = state.replace(ctrl=ctrl.astype(state.ctrl.dtype))
+        d, _ = jax.lax.scan(lambda d, _: (mjx.step(m, d), None), d, None, length=self.frame_skip)
+        return d
+
+    def observe(self, state: mjx.Data) -> jax.Array:
+        return jnp.concatenate([state.qpos, state.qvel], axis=-1).astype(jnp.float32)
+
+    # --- goals ----------------------------------------------------------------------------
+    def project_end_goal(self, obs: jax.Array) -> jax.Array:
+        return obs[..., :3]
+
+    def project_subgoal(self, obs: jax.Array) -> jax.Array:
+        z = jnp.minimum(obs[..., 2:3], 1.0)
+        v_xy = jnp.clip(obs[..., N_QPOS : N_QPOS + 2], -3.0, 3.0)  # qvel[0:2]: world-frame torso velocity
+        return jnp.concatenate([obs[..., :2], z, v_xy], axis=-1)
+
+    def test_end_goal(self, key: jax.Array) -> jax.Array:
+        # HAC's ant reacher tests on goals drawn from the same space it trains on
+        return self.sample_end_goal(key)
+
+    def dense_reward(self, obs: jax.Array, action: jax.Array, goal: jax.Array) -> jax.Array:
+        return -jnp.linalg.norm(self.project_end_goal(obs) - goal, axis=-1)

@@ -1,0 +1,69 @@
+"""Checkpoints of the whole program state with orbax-checkpoint.
+
+A checkpoint after chunk k holds the batched TrainState (networks, optimiser states, replay rings,
+detector, RNG keys, counters) and a small JSON record (chunk index, config fingerprint). orbax
+writes to a temporary directory and renames it when finished, so an interrupted save never looks
+like a checkpoint; on top of that we store a fingerprint of the config and refuse a checkpoint made
+for a different one, and a checkpoint that fails to restore is reported, not silently skipped.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from typing import Any
+
+import jax
+import orbax.checkpoint as ocp
+
+PyTree = Any
+
+
+class CheckpointError(RuntimeError):
+    pass
+
+
+def fingerprint(config_dict: dict) -> str:
+    """What must match for a checkpoint to be resumable: the config, except host-side slicing."""
+    d = json.loads(json.dumps(config_dict, default=list))
+    d.get("protocol", {}).pop("chunk_episodes", None)
+    return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
+
+
+class Checkpointer:
+    def __init__(self, directory: str, keep: int = 2):
+        self.directory = os.path.abspath(directory)
+        self.manager = ocp.CheckpointManager(
+            self.directory, options=ocp.CheckpointManagerOptions(max_to_keep=keep, create=True)
+        )
+
+    def save(self, step: int, state: PyTree, meta: dict) -> None:
+        self.manager.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state),
+                                                         meta=ocp.args.JsonSave(meta)))
+        self.manager.wait_until_finished()
+
+    def latest(self) -> int | None:
+        return self.manager.latest_step()
+
+    def restore(self, step: int, like: PyTree, expect_fingerprint: str) -> tuple[PyTree, dict]:
+        """Restore checkpoint `step` into the structure of `like`; raise CheckpointError if it is corrupt
+        or was made for another config."""
+        abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, like)
+        try:
+            meta = self.manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+        except Exception as e:  # orbax raises several types for a damaged directory
+            raise CheckpointError(f"checkpoint {step} in {self.directory} is unreadable: {e}") from e
+        if meta.get("fingerprint") != expect_fingerprint:
+            raise CheckpointError(
+                f"checkpoint {step} in {self.directory} was made for a different config "
+                f"(fingerprint {meta.get('fingerprint')} != {expect_fingerprint}); refusing to resume"
+            )
+        try:
+            state = self.manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract)))
+        except Exception as e:
+            raise CheckpointError(f"checkpoint {step} in {self.directory} is corrupt: {e}") from e
+        return state["state"], meta
+
+    def close(self) -> None:
+        self.manager.close()

@@ -23,7 +23,7 @@ run: $(STAMP)
 	$(BIN)/python -m cohac_jax.cli run
 
 test: $(STAMP)
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -q
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -399,7 +399,9 @@ class Tracker(Protocol):
     n_modules: int
     window: int  # primitive transitions per detector window
 
-    def observe(self, state: PyTree, obs: Array, action: Array, next_obs: Array, valid: Array) -> PyTree: ...
+    def observe(
+        self, state: PyTree, obs: Array, action: Array, next_obs: Array, valid: Array, record: bool
+    ) -> PyTree: ...
 
     def window_full(self, state: PyTree) -> Array: ...
 
@@ -466,7 +468,7 @@ def collect(
         usage = usage + jax.nn.one_hot(mods[:, moduled_level], n_mod, dtype=jnp.int32) * running[:, None]
         core, rows, (o, a, o2) = jax.vmap(lambda *x: step(hac, *x, train))(agent, env_params, mods, context, core, rows)
         if tracker is not None:
-            ts = jax.vmap(tracker.observe)(ts, o, a, o2, running)
+            ts = jax.vmap(lambda *x: tracker.observe(*x, record=learn_tracker))(ts, o, a, o2, running)
             if learn_tracker:
                 full = jax.vmap(tracker.window_full)(ts)
 

@@ -1,0 +1,202 @@
+"""The `cohac` command line: train, sweep, plot, presets, and `run` (the main job's default)."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from typing import Annotated
+
+import typer
+
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    help="CoHAC and its baselines in JAX: hierarchical RL for environments with hidden modes.",
+)
+
+RUN_DEFAULT = "quick"
+
+
+def _fail(msg: str) -> None:
+    typer.secho(f"error: {msg}", fg=typer.colors.RED, err=True)
+    raise typer.Exit(2)
+
+
+def _resolve(preset: str, seeds: int | None, episodes: int | None, overrides: list[str], only: list[str]):
+    """Preset + command-line changes -> validated (label, config) pairs, before anything compiles."""
+    from cohac_jax import presets
+    from cohac_jax.config import ConfigError
+
+    try:
+        p = presets.get(preset)
+        runs = []
+        for label, cfg in p.runs:
+            if only and label not in only:
+                continue
+            if seeds is not None:
+                if seeds < 1:
+                    raise ConfigError(f"--seeds = {seeds} is invalid: allowed a positive int")
+                cfg = cfg.replace(seeds=tuple(range(seeds)))
+            if episodes is not None:
+                cfg = cfg.replace(protocol=cfg.protocol.replace(episodes=episodes))
+            runs.append((label, presets.apply_overrides(cfg, overrides)))
+        if only and not runs:
+            raise ConfigError(f"--agent {only}: not in preset '{preset}' (has {[lbl for lbl, _ in p.runs]})")
+    except (ConfigError, FileNotFoundError) as e:
+        _fail(str(e))
+    return p, runs
+
+
+def _print_table(label: str, result: dict) -> None:
+    from cohac_jax.results import success_curve
+
+    tests = result["tests"]
+    typer.echo(f"\n{label}: test success over training (mean over seeds, 95% t-interval)")
+    if not len(tests):
+        typer.echo("  (no test phase)")
+        return
+    curve = success_curve(tests)
+    per_mode = tests.groupby(["after_episodes", "mode"])["success"].mean().unstack("mode")
+    head = "  episodes  success     ci95   " + " ".join(f"mode{int(m)}" for m in per_mode.columns)
+    typer.echo(head)
+    for (_, row), (_, pm) in zip(curve.iterrows(), per_mode.iterrows(), strict=True):
+        ci = "" if row["ci"] != row["ci"] else f"+-{row['ci']:.3f}"
+        modes = " ".join(f"{v:5.2f}" for v in pm.to_numpy())
+        typer.echo(f"  {int(row['after_episodes']):>8}  {row['mean']:7.3f} {ci:>8}   {modes}")
+    s = result["summary"]
+    if "detector_matched_accuracy" in s:
+        typer.echo(
+            f"  detector matched accuracy {s['detector_matched_accuracy']['mean']:.3f}, "
+            f"modules used {s.get('modules_used')}"
+        )
+
+
+def _train_preset(p, runs, out: str, resume: bool, progress: bool, checkpoint_every: int) -> dict:
+    from cohac_jax import protocol
+    from cohac_jax.checkpoint import CheckpointError
+    from cohac_jax.results import atomic_write_json
+
+    os.makedirs(out, exist_ok=True)
+    atomic_write_json(
+        os.path.join(out, "preset.json"),
+        {"name": p.name, "figure": p.figure, "title": p.title, "labels": [lbl for lbl, _ in runs]},
+    )
+    results = {}
+    for label, cfg in runs:
+        try:
+            results[label] = protocol.run(
+                cfg, out=os.path.join(out, label), resume=resume, progress=progress, checkpoint_every=checkpoint_every
+            )
+        except (protocol.RunDirError, CheckpointError) as e:
+            _fail(str(e))
+        _print_table(label, results[label])
+    return results
+
+
+@app.command()
+def train(
+    preset: Annotated[str, typer.Option("--preset", "-p", help="preset name (see `cohac presets`) or a .toml file")],
+    seeds: Annotated[int | None, typer.Option(help="number of seeds (0..N-1), batched in one program")] = None,
+    episodes: Annotated[int | None, typer.Option(help="training episodes (overrides the preset)")] = None,
+    out: Annotated[str | None, typer.Option(help="results directory (default runs/<preset>)")] = None,
+    resume: Annotated[bool, typer.Option(help="continue from the newest valid checkpoint in --out")] = False,
+    set_: Annotated[list[str] | None, typer.Option("--set", help="override SECTION.FIELD=VALUE (repeatable)")] = None,
+    agent: Annotated[list[str] | None, typer.Option(help="only these agents/variants of the preset")] = None,
+    checkpoint_every: Annotated[int, typer.Option(min=1, help="checkpoint every N chunks")] = 1,
+    progress: Annotated[bool, typer.Option(help="show a progress bar")] = True,
+) -> None:
+    """Train every agent of a preset; results, checkpoints and a summary go to --out/<agent>/."""
+    p, runs = _resolve(preset, seeds, episodes, set_ or [], agent or [])
+    _train_preset(p, runs, out or os.path.join("runs", p.name), resume, progress, checkpoint_every)
+
+
+@app.command()
+def sweep(
+    smoke: Annotated[bool, typer.Option(help="the CPU-sized smoke variants instead of the full presets")] = False,
+    out: Annotated[str, typer.Option(help="report folder")] = "runs/sweep",
+    only: Annotated[list[str] | None, typer.Option(help="only these presets (default: all)")] = None,
+    seeds: Annotated[int | None, typer.Option(help="seeds per preset (default: the preset's)")] = None,
+    resume: Annotated[bool, typer.Option(help="continue interrupted runs")] = False,
+    progress: Annotated[bool, typer.Option()] = True,
+) -> None:
+    """Run every preset (full size: GPU expected; --smoke: CPU in minutes), then draw every figure."""
+    from cohac_jax import presets
+
+    names = [n for n in presets.names() if n.endswith("-smoke") == smoke]
+    if only:
+        wanted = {o if not smoke or o.endswith("-smoke") else o + "-smoke" for o in only}
+        unknown = wanted - set(names)
+        if unknown:
+            _fail(f"--only {sorted(unknown)}: unknown presets; available: {names}")
+        names = [n for n in names if n in wanted]
+    for name in names:
+        p, runs = _resolve(name, seeds, None, [], [])
+        _train_preset(p, runs, os.path.join(out, name), resume, progress, 1)
+    plot(out)
+
+
+@app.command()
+def plot(directory: Annotated[str, typer.Argument(help="a preset results folder, or a sweep folder of them")]) -> None:
+    """Draw the thesis figures of a results folder into <dir>/figures/."""
+    from cohac_jax import plots
+
+    if not os.path.isdir(directory):
+        _fail(f"not a directory: {directory}")
+    targets = (
+        [directory]
+        if os.path.exists(os.path.join(directory, "preset.json"))
+        else sorted(
+            os.path.join(directory, d)
+            for d in os.listdir(directory)
+            if os.path.exists(os.path.join(directory, d, "preset.json"))
+        )
+    )
+    if not targets:
+        _fail(f"{directory} holds no preset results (no preset.json)")
+    for t in targets:
+        for path in plots.draw_all(t, os.path.join(t, "figures")):
+            typer.echo(f"wrote {path}")
+
+
+@app.command("presets")
+def presets_cmd(
+    show: Annotated[str | None, typer.Option(help="print one preset's resolved configs as JSON")] = None,
+) -> None:
+    """List the presets (one per thesis figure, each with a -smoke variant)."""
+    from cohac_jax import presets
+
+    if show:
+        _, runs = _resolve(show, None, None, [], [])
+        typer.echo(json.dumps({label: cfg.to_dict() for label, cfg in runs}, indent=2, default=list))
+        return
+    for name in presets.names():
+        p = presets.get(name)
+        labels = ", ".join(lbl for lbl, _ in p.runs)
+        typer.echo(f"{name:<16} fig {p.figure:<9} {labels}")
+
+
+@app.command()
+def run(
+    out: Annotated[str | None, typer.Option(help="results directory (default: runs/quick-<time>)")] = None,
+    resume: Annotated[bool, typer.Option(help="continue an interrupted run in --out")] = False,
+) -> None:
+    """The main job on its built-in default: a SHORT cohac vs hac run on the 2-mode pendulum (CPU, minutes)."""
+    typer.echo("cohac run: a SHORT CPU-sized CoHAC vs HAC comparison on the 2-mode pendulum (preset 'quick').")
+    typer.echo("It shows the pipeline end to end, not the thesis's results: those need `make sweep` (GPU).")
+    p, runs = _resolve(RUN_DEFAULT, None, None, [], [])
+    if out is None:
+        import time
+
+        out = os.path.join("runs", time.strftime("quick-%Y%m%d-%H%M%S"))  # never overwrites an earlier run
+    _train_preset(p, runs, out, resume, sys.stderr.isatty(), 1)
+    plot(out)
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,174 @@
+"""Experiment presets: one small TOML file per thesis figure, in `experiments/presets/`.
+
+A preset names the agents (or labelled variants) it compares and the config sections they share;
+its `[smoke]` table holds the overrides of its CPU-sized variant, listed as `<name>-smoke`. Keys are
+checked strictly: an unknown key is an error that names it and lists the allowed ones.
+
+    figure = "5.3"
+    title = "Pendulum, 2 modes: CoHAC vs baselines"
+    agents = ["cohac", "hac", "ddpg", "flat_cohac"]
+    seeds = [0, 1, 2, 3, 4]
+    [env]
+    modes = "torque_sign"
+    [variants.cohac_mlp]            # optional: label -> agent + its own section overrides
+    agent = "cohac"
+    detector = { hidden = [128, 128, 128] }
+    [smoke]                         # overrides for the smoke variant (same sections)
+    protocol = { episodes = 20 }
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from cohac_jax.config import ConfigError, EnvConfig, HacConfig
+from cohac_jax.detector import DetectorConfig
+from cohac_jax.protocol import ExperimentConfig, ProtocolConfig
+
+SECTIONS = {"env": EnvConfig, "hac": HacConfig, "detector": DetectorConfig, "protocol": ProtocolConfig}
+TOP_KEYS = {"figure", "title", "agents", "seeds", "moduled_level", "variants", "smoke", *SECTIONS}
+VARIANT_KEYS = {"agent", "moduled_level", *SECTIONS}
+SMOKE_KEYS = {"seeds", "agents", *SECTIONS}
+
+
+def preset_dir() -> Path:
+    """Where the preset files live: $COHAC_PRESETS, else the repository's experiments/presets."""
+    env = os.environ.get("COHAC_PRESETS")
+    return Path(env) if env else Path(__file__).resolve().parents[2] / "experiments" / "presets"
+
+
+@dataclass(frozen=True)
+class Preset:
+    name: str
+    figure: str
+    title: str
+    runs: tuple[tuple[str, ExperimentConfig], ...]  # (label, config) per compared agent or variant
+
+    def describe(self) -> dict[str, Any]:
+        return {
+            "name": self.name,
+            "figure": self.figure,
+            "title": self.title,
+            "runs": {label: cfg.to_dict() for label, cfg in self.runs},
+        }
+
+
+def _check_keys(where: str, d: dict, allowed: set[str]) -> None:
+    unknown = sorted(set(d) - allowed)
+    if unknown:
+        raise ConfigError(f"{where}: unknown key(s) {unknown}; allowed: {sorted(allowed)}")
+
+
+def _section(name: str, overrides: dict) -> Any:
+    cls = SECTIONS[name]
+    fields = {f.name for f in dataclasses.fields(cls)}
+    if not isinstance(overrides, dict):
+        raise ConfigError(f"[{name}] must be a table of fields, got {overrides!r}")
+    _check_keys(f"[{name}]", overrides, fields)
+    conv = {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
+    return cls(**conv)
+
+
+def _merge(*dicts: dict) -> dict:
+    out: dict = {}
+    for d in dicts:
+        for k, v in d.items():
+            out[k] = {**out.get(k, {}), **v} if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def from_dict(name: str, d: dict, smoke: bool = False) -> Preset:
+    """Build (and validate) a preset from its parsed TOML."""
+    _check_keys(f"preset '{name}'", d, TOP_KEYS)
+    if smoke:
+        s = d.get("smoke", {})
+        _check_keys(f"preset '{name}' [smoke]", s, SMOKE_KEYS)
+        d = _merge(d, s)
+    agents = list(d.get("agents", []))
+    variants = d.get("variants", {})
+    if not agents and not variants:
+        raise ConfigError(f"preset '{name}': needs 'agents' or [variants.*]")
+    seeds = tuple(d.get("seeds", (0, 1, 2, 3, 4)))
+    base = {k: d.get(k, {}) for k in SECTIONS}
+    specs = [(a, {"agent": a}) for a in agents] + list(variants.items())
+    runs = []
+    for label, spec in specs:
+        _check_keys(f"preset '{name}' variant '{label}'", spec, VARIANT_KEYS)
+        merged = _merge(base, {k: spec[k] for k in SECTIONS if k in spec})
+        if "env" in merged and "name" not in merged["env"]:
+            merged["env"] = {"name": "pendulum", **merged["env"]}
+        env_name = merged.get("env", {}).get("name", "pendulum")
+        hac_defaults = dataclasses.asdict(HacConfig.for_env(env_name))
+        merged["hac"] = {**hac_defaults, **merged.get("hac", {})}
+        sections = {k: _section(k, merged.get(k, {})) for k in SECTIONS}
+        cfg = ExperimentConfig(
+            agent=spec.get("agent", label),
+            seeds=seeds,
+            moduled_level=spec.get("moduled_level", d.get("moduled_level", 0)),
+            **sections,
+        )
+        runs.append((label, cfg))
+    return Preset(name + ("-smoke" if smoke else ""), str(d.get("figure", "")), str(d.get("title", name)), tuple(runs))
+
+
+def load_file(path: str | Path, smoke: bool = False) -> Preset:
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"preset file not found: {path}")
+    try:
+        d = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"preset file {path} is not valid TOML: {e}") from e
+    return from_dict(path.stem, d, smoke)
+
+
+def names() -> list[str]:
+    """Every preset name: each figure's preset and its '-smoke' variant."""
+    files = sorted(preset_dir().glob("*.toml"))
+    return [n for f in files for n in (f.stem, f.stem + "-smoke")]
+
+
+def get(name: str) -> Preset:
+    """A preset by name (`fig5_3`, `fig5_3-smoke`, ...) or by path to a TOML file."""
+    if name.endswith(".toml") or os.sep in name:
+        return load_file(name)
+    smoke = name.endswith("-smoke")
+    stem = name[: -len("-smoke")] if smoke else name
+    path = preset_dir() / f"{stem}.toml"
+    if not path.exists():
+        raise ConfigError(f"unknown preset '{name}'; available: {names()}")
+    return load_file(path, smoke)
+
+
+def parse_override(text: str) -> tuple[str, str, Any]:
+    """'detector.alpha=0.1' -> ('detector', 'alpha', 0.1). Values parse as JSON, else as strings."""
+    if "=" not in text or "." not in text.split("=", 1)[0]:
+        raise ConfigError(f"override '{text}': expected SECTION.FIELD=VALUE, e.g. detector.alpha=0.1")
+    key, raw = text.split("=", 1)
+    section, field = key.strip().split(".", 1)
+    if section not in SECTIONS:
+        raise ConfigError(f"override '{text}': unknown section '{section}'; allowed: {sorted(SECTIONS)}")
+    fields = {f.name for f in dataclasses.fields(SECTIONS[section])}
+    if field not in fields:
+        raise ConfigError(f"override '{text}': unknown field '{section}.{field}'; allowed: {sorted(fields)}")
+    try:
+        value = json.loads(raw)
+    except json.JSONDecodeError:
+        value = raw
+    if isinstance(value, list):
+        value = tuple(value)
+    return section, field, value
+
+
+def apply_overrides(cfg: ExperimentConfig, overrides: list[str]) -> ExperimentConfig:
+    """Apply SECTION.FIELD=VALUE overrides; every changed section is validated again."""
+    for text in overrides:
+        section, field, value = parse_override(text)
+        cfg = cfg.replace(**{section: getattr(cfg, section).replace(**{field: value})})
+    return cfg

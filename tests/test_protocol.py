@@ -1,0 +1,150 @@
+"""The protocol: chunking never changes results; kill -9 and resume equals an uninterrupted run."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from cohac_jax import presets, protocol
+from cohac_jax.checkpoint import CheckpointError
+from cohac_jax.config import ConfigError, EnvConfig, HacConfig
+from cohac_jax.detector import DetectorConfig
+from cohac_jax.protocol import ExperimentConfig, ProtocolConfig
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def tiny(agent="cohac", chunk=5, episodes=10, **proto):
+    return ExperimentConfig(
+        agent=agent,
+        env=EnvConfig(modes="torque_sign", max_actions=40, switch_every=3),
+        hac=HacConfig(levels=2, horizon=7, hidden=(16,), batch_size=32, updates_per_episode=2, buffer_episodes=3),
+        detector=DetectorConfig(max_modules=2, known_modes=2, window=15, batch_size=10, warmup_windows=1),
+        protocol=ProtocolConfig(
+            episodes=episodes, test_every=5, test_episodes_per_mode=2, chunk_episodes=chunk, **proto
+        ),
+        seeds=(0, 1),
+    )
+
+
+def test_plan_cuts_chunks_at_test_phases():
+    chunks = protocol.plan(ProtocolConfig(episodes=12, test_every=5, test_episodes_per_mode=1, chunk_episodes=3))
+    assert [(c.kind, c.start, c.n) for c in chunks] == [
+        ("train", 0, 3),
+        ("train", 3, 2),
+        ("test", 5, 0),
+        ("train", 5, 3),
+        ("train", 8, 2),
+        ("test", 10, 1),
+        ("train", 10, 2),
+    ]
+
+
+def test_training_modes_follow_the_schedule():
+    cfg = tiny(episodes=12)
+    modes = protocol.training_modes(cfg)
+    assert modes.shape == (2, 12)
+    assert modes[0].tolist() == [0, 0, 0, 1, 1, 1, 0, 0, 0, 1, 1, 1]
+    adv = protocol.training_modes(tiny(episodes=12, test_advances_schedule=True))
+    # each test phase (2 modes x 2 episodes) shifts the schedule by 4: episode 5 sits at global index 9
+    # (block 3, mode 1), episode 8 at 12 (block 4, mode 0), episode 10 at 18 (block 6, mode 0)
+    assert adv[0].tolist() == [0, 0, 0, 1, 1, 1, 1, 1, 0, 0, 0, 0]
+
+
+def test_chunk_size_does_not_change_results():
+    one = protocol.run(tiny(chunk=1), progress=False)
+    five = protocol.run(tiny(chunk=5), progress=False)
+    for table in ("tests", "train", "windows"):
+        a, b = one[table].drop(columns="chunk"), five[table].drop(columns="chunk")
+        assert len(a) > 0
+        pd.testing.assert_frame_equal(a, b)
+
+
+def test_kill_and_resume_equals_uninterrupted(tmp_path):
+    ref = protocol.run(tiny("hac", chunk=2), out=str(tmp_path / "ref"), progress=False)
+    out = tmp_path / "killed"
+    env = {**os.environ, "PYTHONPATH": os.path.join(ROOT, "src")}
+    script = (
+        "import sys; sys.path.insert(0, {!r}); from test_protocol import tiny; from cohac_jax import protocol; "
+        "protocol.run(tiny('hac', chunk=2), out={!r}, resume=True, progress=False)"
+    ).format(os.path.join(ROOT, "tests"), str(out))
+    proc = subprocess.Popen([sys.executable, "-c", script], env=env)
+    ckpt = out / "checkpoints"
+    deadline = time.time() + 300
+    while time.time() < deadline and proc.poll() is None:  # wait for a second checkpoint, then SIGKILL
+        if ckpt.exists() and len([d for d in ckpt.iterdir() if d.name.isdigit()]) >= 1:
+            break
+        time.sleep(0.05)
+    time.sleep(0.3)
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    res = protocol.run(tiny("hac", chunk=2), out=str(out), resume=True, progress=False)
+    for table in ("tests", "train"):
+        a = pd.read_csv(tmp_path / "ref" / f"{table}.csv")
+        b = pd.read_csv(out / f"{table}.csv")
+        pd.testing.assert_frame_equal(a, b)
+        pd.testing.assert_frame_equal(
+            ref[table].reset_index(drop=True), res[table].reset_index(drop=True), check_dtype=False
+        )
+
+
+def test_output_dir_is_protected(tmp_path):
+    cfg = tiny("hac", episodes=2)
+    cfg = cfg.replace(protocol=cfg.protocol.replace(test_every=2, test_episodes_per_mode=1, chunk_episodes=2))
+    protocol.run(cfg, out=str(tmp_path), progress=False)
+    before = (tmp_path / "train.csv").read_text()
+    with pytest.raises(protocol.RunDirError, match="already holds results"):
+        protocol.run(cfg, out=str(tmp_path), progress=False)
+    other = cfg.replace(hac=cfg.hac.replace(gamma=0.9))
+    with pytest.raises(protocol.RunDirError, match="different config"):
+        protocol.run(other, out=str(tmp_path), resume=True, progress=False)
+    assert (tmp_path / "train.csv").read_text() == before
+    # a tampered checkpoint is refused, not used
+    steps = [d for d in (tmp_path / "checkpoints").iterdir() if d.name.isdigit()]
+    for f in (steps[-1] / "meta").rglob("*"):
+        if f.is_file():
+            f.write_text("{not json")
+    with pytest.raises(CheckpointError):
+        protocol.run(cfg, out=str(tmp_path), resume=True, progress=False)
+    assert (tmp_path / "train.csv").read_text() == before
+
+
+def test_every_preset_resolves_and_bad_presets_are_clear(tmp_path):
+    for name in presets.names():
+        p = presets.get(name)
+        assert p.runs
+    bad = tmp_path / "bad.toml"
+    bad.write_text('agents = ["cohac"]\n[detector]\nalpah = 0.1\n')
+    with pytest.raises(ConfigError, match="alpah"):
+        presets.get(str(bad))
+    bad.write_text('agents = ["cohac"]\nepisodes = 3\n')
+    with pytest.raises(ConfigError, match="episodes"):
+        presets.get(str(bad))
+    with pytest.raises(ConfigError, match="unknown preset"):
+        presets.get("fig9_9")
+    cfg = presets.get("quick").runs[0][1]
+    assert presets.apply_overrides(cfg, ["detector.alpha=0.1"]).detector.alpha == 0.1
+    for bad_override, match in (
+        ("detector.alpah=1", "alpah"),
+        ("detector.alpha=2", "alpha"),
+        ("alpha=1", "SECTION.FIELD"),
+        ("net.x=1", "section"),
+    ):
+        with pytest.raises(ConfigError, match=match):
+            presets.apply_overrides(cfg, [bad_override])
+
+
+def test_experiment_config_validation():
+    with pytest.raises(ConfigError, match="agent"):
+        tiny("sac")
+    with pytest.raises(ConfigError, match="moduled_level"):
+        tiny().replace(moduled_level=2)
+    with pytest.raises(ConfigError, match="seeds"):
+        tiny().replace(seeds=())
+    np.testing.assert_array_equal(protocol.training_modes(tiny()).shape, (2, 10))

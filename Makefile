@@ -31,3 +31,8 @@ lint: $(STAMP)
 
 clean:
 	rm -rf $(VENV) .jax_cache .pytest_cache
+
+.PHONY: sweep
+# make sweep: every preset at full size (GPU expected); make sweep SMOKE=1: the CPU-sized variants.
+sweep: $(STAMP)
+	$(BIN)/cohac sweep $(if $(SMOKE),--smoke --out runs/sweep-smoke,--out runs/sweep)

@@ -76,7 +76,8 @@ def make_agent(
     """The agent `name` on `env` with `n_modes` hidden modes (the oracle and onehot agents see them)."""
     check_agent(name, hac_cfg.levels, moduled_level, n_modes, detector_cfg)
     if name in ("ddpg", "flat_cohac"):
-        hac_cfg = hac_cfg.replace(levels=1)
+        # a flat agent's single level gets the whole action budget as its horizon (one call = the episode)
+        hac_cfg = hac_cfg.replace(levels=1, horizon=env.max_actions)
     L = hac_cfg.levels
     per_level = lambda value: tuple(value if i == moduled_level else 1 for i in range(L))
 

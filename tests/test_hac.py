@@ -207,3 +207,42 @@ def test_bad_env_config_is_rejected():
         EnvConfig(switch_every=0)
     with pytest.raises(ConfigError, match="modes"):
         EnvConfig(modes="heavy")
+
+
+def test_short_training_makes_the_bottom_level_reach_nearby_subgoals_more_often():
+    """A learning smoke test that can fail: 40 episodes of a 2-level agent must raise how often its greedy
+    bottom level reaches a nearby subgoal within H = 10 actions (measured: 0.30 untrained -> 0.38)."""
+    from cohac_jax.envs.pendulum import PendulumState
+
+    cfg = TrainConfig(
+        env=EnvConfig(modes="stationary", max_actions=100),
+        hac=HacConfig(levels=2, horizon=10, hidden=(64, 64), batch_size=128, updates_per_episode=20,
+                      buffer_episodes=40),
+        episodes=40,
+    )
+    hac = H.setup(cfg)
+    env = hac.env
+    params = mode_params(env.mode_table("stationary"), 0)
+    k1, k2, k3 = jax.random.split(jax.random.PRNGKey(9), 3)
+    n = 500
+    start = PendulumState(jax.random.uniform(k1, (n,), minval=-np.pi, maxval=np.pi),
+                          jax.random.uniform(k2, (n,), minval=-3.0, maxval=3.0))
+    offset = jax.random.uniform(k3, (n, 2), minval=jnp.array([-0.4, -1.5]), maxval=jnp.array([0.4, 1.5]))
+    goal = env.project_subgoal(jax.vmap(env.observe)(start)) + offset
+    thr = jnp.asarray(env.subgoal_thresholds)
+
+    @jax.jit
+    def reach_rate(actor):
+        s, hit = start, jnp.zeros(n, bool)
+        for _ in range(10):
+            a = hac.levels[0].nets.act(actor, jax.vmap(env.observe)(s), goal)
+            s = jax.vmap(lambda st, ac: env.step(params, st, ac))(s, a)
+            hit = hit | within(env.project_subgoal(jax.vmap(env.observe)(s)), goal, thr)
+        return hit.mean()
+
+    first = lambda st, i: jax.tree_util.tree_map(lambda x: x[i, 0], st.agent.levels[0].actor)
+    init = jax.vmap(lambda k: H.init_train_state(hac, jax.random.PRNGKey(k)))(jnp.arange(2))
+    trained, _ = H.train(cfg, [0, 1])
+    for i in range(2):
+        before, after = float(reach_rate(first(init, i))), float(reach_rate(first(trained, i)))
+        assert after >= before + 0.05, (i, before, after)

@@ -1,0 +1,63 @@
+"""The `cohac` command line as a user runs it: one smoke preset end to end, figures included."""
+
+import json
+import os
+
+import pandas as pd
+import pytest
+from typer.testing import CliRunner
+
+from cohac_jax.cli import app
+
+runner = CliRunner()
+
+
+@pytest.mark.parametrize("cmd", [[], ["train"], ["sweep"], ["plot"], ["presets"], ["run"]])
+def test_help(cmd):
+    res = runner.invoke(app, [*cmd, "--help"])
+    assert res.exit_code == 0 and "Usage" in res.output
+
+
+def test_presets_lists_every_figure():
+    res = runner.invoke(app, ["presets"])
+    assert res.exit_code == 0
+    for name in ("fig5_3", "fig5_3-smoke", "fig5_4", "fig5_9", "fig5_14", "quick"):
+        assert name in res.output
+
+
+def test_smoke_preset_end_to_end_with_figures(tmp_path):
+    out = str(tmp_path / "quick")
+    res = runner.invoke(app, ["train", "--preset", "quick-smoke", "--out", out, "--no-progress",
+                              "--set", "detector.alpha=0.05"])
+    assert res.exit_code == 0, res.output
+    assert "test success over training" in res.output
+    for agent in ("cohac", "hac"):
+        d = os.path.join(out, agent)
+        cfg = json.load(open(os.path.join(d, "config.json")))
+        assert cfg["detector"]["alpha"] == 0.05
+        tests = pd.read_csv(os.path.join(d, "tests.csv"))
+        assert sorted(tests["mode"].unique()) == [0, 1] and len(tests) == 2 * 2 * 2  # phases x modes x seeds
+        assert os.path.exists(os.path.join(d, "summary.json"))
+    res = runner.invoke(app, ["plot", out])
+    assert res.exit_code == 0, res.output
+    pngs = os.listdir(os.path.join(out, "figures"))
+    assert pngs and all(os.path.getsize(os.path.join(out, "figures", p)) > 5000 for p in pngs)
+    # the same directory again without --resume is refused; nothing is overwritten
+    before = open(os.path.join(out, "hac", "train.csv")).read()
+    res = runner.invoke(app, ["train", "--preset", "quick-smoke", "--out", out, "--no-progress", "--agent", "hac"])
+    assert res.exit_code == 2 and "already holds results" in res.output
+    assert open(os.path.join(out, "hac", "train.csv")).read() == before
+
+
+@pytest.mark.parametrize("args, message", [
+    (["train", "--preset", "fig9_9"], "unknown preset"),
+    (["train", "--preset", "quick-smoke", "--set", "detector.alpah=0.1"], "alpah"),
+    (["train", "--preset", "quick-smoke", "--set", "hac.gamma=3"], "gamma"),
+    (["train", "--preset", "quick-smoke", "--set", "gamma"], "SECTION.FIELD"),
+    (["train", "--preset", "quick-smoke", "--agent", "sac"], "not in preset"),
+    (["train", "--preset", "quick-smoke", "--seeds", "0"], "seeds"),
+    (["plot", "/nonexistent/dir"], "not a directory"),
+])
+def test_bad_input_is_a_clear_error_before_any_compile(args, message):
+    res = runner.invoke(app, args)
+    assert res.exit_code == 2 and message in res.output, res.output

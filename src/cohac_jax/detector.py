@@ -125,8 +125,8 @@ class DetectorConfig(_Base):
             _fail("DetectorConfig", "hidden", self.hidden, "a tuple of positive ints")
         if not isinstance(self.persistent_buffer, bool):
             _fail("DetectorConfig", "persistent_buffer", self.persistent_buffer, "True or False")
-        if self.persistent_buffer:
-            _int(self, "buffer_size", self.window, 100_000_000)
+        # checked whether or not the variant is on, so a bad value never waits to surprise a later run
+        _int(self, "buffer_size", self.window if self.persistent_buffer else 1, 100_000_000)
 
     @property
     def spawn_cap(self) -> int:

@@ -211,6 +211,30 @@ def check(cfg: ExperimentConfig) -> None:
         raise ConfigError(f"expected an ExperimentConfig, got {type(cfg).__name__}")
 
 
+class DivergenceError(FloatingPointError):
+    """A loss, Q value or detector score became NaN or inf."""
+
+
+def check_finite(m: dict, chunk: Chunk, seeds: tuple[int, ...]) -> None:
+    """Raise DivergenceError naming the run, the episode and the quantity of the first non-finite metric."""
+    for name, v in sorted(m.items()):
+        if isinstance(v, dict):
+            check_finite({f"{name}.{k}": x for k, x in v.items()}, chunk, seeds)
+            continue
+        v = np.asarray(v)
+        if not np.issubdtype(v.dtype, np.floating) or np.isfinite(v).all():
+            continue
+        bad = np.argwhere(~np.isfinite(v))[0]
+        if chunk.kind == "train":  # leaves (episodes, runs, ...)
+            where = f"training episode {chunk.start + int(bad[0])}"
+            run = int(bad[1])
+        else:  # leaves (modes, episodes, runs, ...)
+            where = f"test phase {chunk.n} (mode {int(bad[0])}, episode {int(bad[1])})"
+            run = int(bad[2])
+        raise DivergenceError(f"{name} is not finite ({v[tuple(bad)]}) in run {run} (seed {seeds[run]}), {where}; "
+                              "the results and checkpoint written before this chunk are intact")
+
+
 class RunDirError(RuntimeError):
     """The output directory cannot be used as asked (exists, belongs to another config, is locked)."""
 
@@ -292,6 +316,7 @@ def run(
             c = chunks[k]
             t = time.time()
             state, m = run_chunk(agent, cfg, state, c, modes)
+            check_finite(m, c, cfg.seeds)  # before anything of this chunk is written
             if c.kind == "train":
                 store.add("train", train_rows(m, cfg.seeds, c.start, k))
                 store.add("windows", window_rows(m, cfg.seeds, c.start, k))

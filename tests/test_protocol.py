@@ -65,7 +65,11 @@ def test_chunk_size_does_not_change_results():
         pd.testing.assert_frame_equal(a, b)
 
 
-def test_kill_and_resume_equals_uninterrupted(tmp_path):
+def test_kill_at_random_moments_and_resume_equals_uninterrupted(tmp_path):
+    """SIGKILL the training process at random moments (while compiling, mid-chunk, mid-write), resume each
+    time; no results file is ever half-written, and the final results equal an uninterrupted run's."""
+    import random
+
     ref = protocol.run(tiny("hac", chunk=2), out=str(tmp_path / "ref"), progress=False)
     out = tmp_path / "killed"
     env = {**os.environ, "PYTHONPATH": os.path.join(ROOT, "src")}
@@ -73,25 +77,32 @@ def test_kill_and_resume_equals_uninterrupted(tmp_path):
         "import sys; sys.path.insert(0, {!r}); from test_protocol import tiny; from cohac_jax import protocol; "
         "protocol.run(tiny('hac', chunk=2), out={!r}, resume=True, progress=False)"
     ).format(os.path.join(ROOT, "tests"), str(out))
-    proc = subprocess.Popen([sys.executable, "-c", script], env=env)
-    ckpt = out / "checkpoints"
-    deadline = time.time() + 300
-    while time.time() < deadline and proc.poll() is None:  # wait for a second checkpoint, then SIGKILL
-        if ckpt.exists() and len([d for d in ckpt.iterdir() if d.name.isdigit()]) >= 1:
-            break
-        time.sleep(0.05)
-    time.sleep(0.3)
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGKILL)
-    proc.wait()
+    rng = random.Random(os.environ.get("COHAC_KILL_SEED", "0"))
+    kills = 0
+    for _ in range(3):
+        proc = subprocess.Popen([sys.executable, "-c", script], env=env)
+        # wait until this attempt has written something new, then kill it a random moment later
+        mark = len(list(out.glob("*.csv"))) and os.path.getmtime(out / "train.csv")
+        deadline = time.time() + 300
+        while time.time() < deadline and proc.poll() is None:
+            if (out / "train.csv").exists() and os.path.getmtime(out / "train.csv") != mark:
+                break
+            time.sleep(0.02)
+        time.sleep(rng.uniform(0.0, 1.5))
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGKILL)
+            kills += 1
+        proc.wait()
+        for table in ("train", "tests"):
+            f = out / f"{table}.csv"
+            if f.exists() and f.stat().st_size > 1:  # (a table with no rows yet is an empty line)
+                pd.read_csv(f)  # parses: never truncated
     res = protocol.run(tiny("hac", chunk=2), out=str(out), resume=True, progress=False)
+    assert kills >= 1
     for table in ("tests", "train"):
-        a = pd.read_csv(tmp_path / "ref" / f"{table}.csv")
-        b = pd.read_csv(out / f"{table}.csv")
-        pd.testing.assert_frame_equal(a, b)
-        pd.testing.assert_frame_equal(
-            ref[table].reset_index(drop=True), res[table].reset_index(drop=True), check_dtype=False
-        )
+        pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "ref" / f"{table}.csv"), pd.read_csv(out / f"{table}.csv"))
+        pd.testing.assert_frame_equal(ref[table].reset_index(drop=True), res[table].reset_index(drop=True),
+                                      check_dtype=False)
 
 
 def test_output_dir_is_protected(tmp_path):

@@ -1,3 +1,16 @@
-"""cohac-jax: Contextual Hierarchical Actor-Critic (CoHAC) and its baselines, in JAX."""
+"""cohac-jax: Contextual Hierarchical Actor-Critic (CoHAC) and its baselines, in JAX.
+
+Public API: `Config` (= ExperimentConfig) and its parts, `presets`, `train`, `evaluate`, `load`.
+"""
+
+from cohac_jax import presets
+from cohac_jax.api import Results, evaluate, load, train
+from cohac_jax.config import ConfigError, EnvConfig, HacConfig
+from cohac_jax.detector import DetectorConfig
+from cohac_jax.protocol import ExperimentConfig, ProtocolConfig
+
+Config = ExperimentConfig
 
 __version__ = "0.1.0"
+__all__ = ["Config", "ConfigError", "DetectorConfig", "EnvConfig", "ExperimentConfig", "HacConfig",
+           "ProtocolConfig", "Results", "evaluate", "load", "presets", "train"]

@@ -1,5 +1,6 @@
 """Every agent trains inside the same compiled protocol; CoHAC's detector finds the hidden modes."""
 
+import jax
 import numpy as np
 import pytest
 
@@ -26,8 +27,8 @@ def tiny(agent: str, **kw) -> ExperimentConfig:
 
 
 @pytest.mark.parametrize("agent", AGENTS)
-def test_every_agent_trains_and_tests(agent):
-    res = protocol.run(tiny(agent), progress=False)
+def test_every_agent_trains_tests_and_checkpoints(agent, tmp_path):
+    res = protocol.run(tiny(agent), out=str(tmp_path), progress=False)
     train, tests = res["train"], res["tests"]
     assert len(train) == 4 * 2 and len(tests) == 2 * 2
     losses = train[[c for c in train if c.startswith("critic_loss_")]].to_numpy()
@@ -35,6 +36,14 @@ def test_every_agent_trains_and_tests(agent):
     assert train["true_mode"].tolist()[:4] == [0, 0, 0, 0] and set(train["true_mode"]) == {0, 1}
     if agent in ("cohac", "flat_cohac", "cohac_buffer"):
         assert len(res["windows"]) > 0 and {"active", "loss", "n_live"} <= set(res["windows"])
+    # its whole state round-trips through a checkpoint
+    from cohac_jax.checkpoint import Checkpointer, fingerprint
+
+    ckpt = Checkpointer(str(tmp_path / "checkpoints"))
+    back, meta = ckpt.restore(ckpt.latest(), res["state"], fingerprint(tiny(agent).to_dict()))
+    ckpt.close()
+    same = jax.tree_util.tree_map(lambda a, b: bool(np.array_equal(np.asarray(a), np.asarray(b))), back, res["state"])
+    assert all(jax.tree_util.tree_leaves(same))
 
 
 def test_agent_structure():

@@ -15,6 +15,7 @@ import os
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import orbax.checkpoint as ocp
 
 PyTree = Any
@@ -22,6 +23,15 @@ PyTree = Any
 
 class CheckpointError(RuntimeError):
     pass
+
+
+def _pack(tree: PyTree) -> PyTree:
+    """orbax refuses zero-size arrays (e.g. the goal field of a goal-free DDPG buffer): store 1 element."""
+    return jax.tree_util.tree_map(lambda x: jnp.zeros((1,), x.dtype) if x.size == 0 else x, tree)
+
+
+def _unpack(restored: PyTree, like: PyTree) -> PyTree:
+    return jax.tree_util.tree_map(lambda r, x: x if x.size == 0 else r, restored, like)
 
 
 def fingerprint(config_dict: dict) -> str:
@@ -39,7 +49,7 @@ class Checkpointer:
         )
 
     def save(self, step: int, state: PyTree, meta: dict) -> None:
-        self.manager.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state),
+        self.manager.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(_pack(state)),
                                                          meta=ocp.args.JsonSave(meta)))
         self.manager.wait_until_finished()
 
@@ -49,7 +59,7 @@ class Checkpointer:
     def restore(self, step: int, like: PyTree, expect_fingerprint: str) -> tuple[PyTree, dict]:
         """Restore checkpoint `step` into the structure of `like`; raise CheckpointError if it is corrupt
         or was made for another config."""
-        abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, like)
+        abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, _pack(like))
         try:
             meta = self.manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
         except Exception as e:  # orbax raises several types for a damaged directory
@@ -63,7 +73,7 @@ class Checkpointer:
             state = self.manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract)))
         except Exception as e:
             raise CheckpointError(f"checkpoint {step} in {self.directory} is corrupt: {e}") from e
-        return state["state"], meta
+        return _unpack(state["state"], like), meta
 
     def close(self) -> None:
         self.manager.close()

@@ -87,6 +87,7 @@ def test_cohac_detector_finds_the_two_pendulum_modes():
     acc = res["summary"]["detector_matched_accuracy"]["per_seed"]
     assert min(acc) >= 0.75 and np.mean(acc) >= 0.8, acc
     assert res["summary"]["modules_used"] == [2, 2]
+    assert all(d is not None and d <= 3 for d in res["summary"]["switch_delay_windows_median"])
     # after warm-up the windows' active module follows the true mode
     w = res["windows"]
     late = w[w["episode"] >= 12]

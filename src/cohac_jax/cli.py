@@ -155,8 +155,11 @@ def plot(directory: Annotated[str, typer.Argument(help="a preset results folder,
     )
     if not targets:
         _fail(f"{directory} holds no preset results (no preset.json)")
+    sweep = targets != [directory]
     for t in targets:
-        for path in plots.draw_all(t, os.path.join(t, "figures")):
+        # a sweep's figures all go into one report folder, <sweep>/figures/<preset>/
+        out = os.path.join(directory, "figures", os.path.basename(t)) if sweep else os.path.join(t, "figures")
+        for path in plots.draw_all(t, out):
             typer.echo(f"wrote {path}")
 
 

@@ -207,6 +207,16 @@ def summarize(store: ResultsStore, n_modes: int) -> dict:
         out["modules_used"] = live
     if len(windows) and "n_live" in windows:
         out["modules_live_at_end"] = [int(g["n_live"].iloc[-1]) for _, g in windows.groupby("run")]
+        # at window resolution: windows from a true mode change until the detector shows the new mode, and
+        # switches onto a wrong mode (modules matched to modes per run)
+        delays, false = [], []
+        for _, g in windows.groupby("run"):
+            pred, true = g["active"].to_numpy(), g["true_mode"].to_numpy()
+            d = M.switch_delays(pred, true)
+            delays.append(float(np.median(d)) if len(d) and np.isfinite(d).any() else None)
+            false.append(int(M.false_switches(pred, true)))
+        out["switch_delay_windows_median"] = delays
+        out["false_switches"] = false
     return out
 
 

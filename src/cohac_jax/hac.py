@@ -447,6 +447,9 @@ def collect(
     modules = jnp.zeros((runs, hac.L), jnp.int32) if modules is None else modules
     context = jnp.zeros((runs, 0)) if context is None else context
     n_mod = hac.levels[moduled_level].n_modules
+    # only the networks enter the loop: a replay ring closed over by the while loop would be copied when it
+    # is updated in place after the episode
+    agent = AgentState(agent.levels, ())
     core = jax.vmap(lambda p, k: init_episode(hac, p, k, train))(env_params, key)
     rows = jax.vmap(lambda _: _empty_rows(hac))(jnp.arange(runs)) if train else tuple(() for _ in hac.levels)
     usage = jnp.zeros((runs, n_mod), jnp.int32)

@@ -46,18 +46,15 @@ def add(buffer: Buffer, rows: PyTree, valid: jax.Array, which: jax.Array | None 
     which = jnp.zeros(valid.shape, jnp.int32) if which is None else which.astype(jnp.int32)
     onehot = jax.nn.one_hot(which, n, dtype=jnp.int32) * valid[:, None].astype(jnp.int32)  # (T, n)
     rank = jnp.take_along_axis(jnp.cumsum(onehot, axis=0), which[:, None], axis=1)[:, 0] - 1
-    pos = (buffer.ptr[which] + rank) % cap
     # invalid rows scatter out of bounds and are dropped; configs guarantee one episode never overfills a ring
     # (duplicate scatter indices would make the surviving row unspecified)
-    flat = jnp.where(valid, which * cap + pos, n * cap)
+    pos = jnp.where(valid, (buffer.ptr[which] + rank) % cap, cap)
     count = jnp.sum(onehot, axis=0)
-
-    def write(store, x):
-        store = store.reshape((n * cap, *store.shape[2:]))
-        store = store.at[flat].set(x.astype(store.dtype), mode="drop")
-        return store.reshape((n, cap, *store.shape[1:]))
-
-    data = jax.tree_util.tree_map(write, buffer.data, rows)
+    # a 2-d (ring, row) scatter updates the rings in place; reshaping them to one flat axis first made XLA
+    # copy every ring on every write (28 ms vs 0.1 ms for an 800k-row ring on a 2-core CPU)
+    data = jax.tree_util.tree_map(
+        lambda store, x: store.at[which, pos].set(x.astype(store.dtype), mode="drop"), buffer.data, rows
+    )
     return Buffer(data, (buffer.ptr + count) % cap, jnp.minimum(buffer.size + count, cap))
 
 

@@ -106,6 +106,9 @@ def test_mode_schedules():
         (lambda: mode_schedule(jax.random.PRNGKey(0), 10, -5, 2), "switch_every"),
         (lambda: mode_schedule(jax.random.PRNGKey(0), 10, 5, 2, "shuffled"), "allowed"),
         (lambda: Pendulum().check_action(np.zeros((4, 2))), "shape"),
+        (lambda: Pendulum(subgoal_thresholds=(0.1,)), "one per goal dimension"),
+        (lambda: Pendulum(end_goal_thresholds=(0.1, -1.0)), "end_goal_thresholds"),
+        (lambda: Pendulum(max_actions=0), "max_actions"),
     ],
 )
 def test_bad_input_is_a_clear_value_error(call, match):

@@ -124,6 +124,15 @@ def test_output_dir_is_protected(tmp_path):
     with pytest.raises(CheckpointError):
         protocol.run(cfg, out=str(tmp_path), resume=True, progress=False)
     assert (tmp_path / "train.csv").read_text() == before
+    # so is a truncated one (its array files cut in half)
+    (tmp_path / "checkpoints").rename(tmp_path / "tampered")
+    protocol.run(cfg, out=str(tmp_path / "fresh"), progress=False)
+    steps = [d for d in (tmp_path / "fresh" / "checkpoints").iterdir() if d.name.isdigit()]
+    for f in (steps[-1] / "state").rglob("*"):
+        if f.is_file() and f.stat().st_size > 64:
+            f.write_bytes(f.read_bytes()[: f.stat().st_size // 2])
+    with pytest.raises(CheckpointError):
+        protocol.run(cfg, out=str(tmp_path / "fresh"), resume=True, progress=False)
 
 
 def test_every_preset_resolves_and_bad_presets_are_clear(tmp_path):

@@ -317,6 +317,8 @@ def run(
             t = time.time()
             state, m = run_chunk(agent, cfg, state, c, modes)
             check_finite(m, c, cfg.seeds)  # before anything of this chunk is written
+            if c.kind == "train" and state.tracker is not None:
+                check_finite({"detector.lam": np.asarray(state.tracker.lam)[None]}, c, cfg.seeds)
             if c.kind == "train":
                 store.add("train", train_rows(m, cfg.seeds, c.start, k))
                 store.add("windows", window_rows(m, cfg.seeds, c.start, k))

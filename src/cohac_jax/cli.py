@@ -181,6 +181,41 @@ def presets_cmd(
 
 
 @app.command()
+def bench(
+    workload: Annotated[str, typer.Option(help="thesis-pendulum | reference-pendulum | ant")] = "thesis-pendulum",
+    runs: Annotated[str, typer.Option(help="run counts, comma-separated (e.g. 1,8,64,256)")] = "1,8",
+    episodes: Annotated[int, typer.Option(min=1, help="training episodes per timed chunk")] = 3,
+    json_out: Annotated[str | None, typer.Option("--json", help="write one record per run count here")] = None,
+) -> None:
+    """Time compiled training chunks (steady state; compile apart) and print steps/s per run and summed."""
+    from cohac_jax import bench as B
+    from cohac_jax.results import atomic_write_json
+
+    if workload not in B.WORKLOADS:
+        _fail(f"--workload {workload!r}: allowed {list(B.WORKLOADS)}")
+    try:
+        counts = [int(x) for x in runs.split(",") if x.strip()]
+        assert counts and all(c > 0 for c in counts)
+    except (ValueError, AssertionError):
+        _fail(f"--runs {runs!r}: expected positive ints separated by commas, e.g. 1,8,64")
+    records = []
+    typer.echo(f"{'runs':>5} {'steps/s/run':>12} {'steps/s total':>14} {'episodes/s':>11} {'compile s':>10} "
+               f"{'update share':>13}  device")
+    for n in counts:
+        r = B.bench_training(workload, n, episodes)
+        records.append(r)
+        typer.echo(f"{n:>5} {r['steps_per_s_per_run']:>12.0f} {r['steps_per_s_total']:>14.0f} "
+                   f"{r['episodes_per_s']:>11.2f} {r['compile_s']:>10.1f} {r['update_share']:>13.2f}  {r['device']}")
+        if workload == "ant":
+            s = B.bench_ant_step(n)
+            records.append(s)
+            typer.echo(f"      env step alone: {s['ours_physics_steps_per_s_total']:.0f} physics steps/s, raw mjx "
+                       f"{s['raw_mjx_physics_steps_per_s_total']:.0f} (ratio {s['ours_vs_raw']:.2f})")
+        if json_out:
+            atomic_write_json(json_out, records)
+
+
+@app.command()
 def run(
     out: Annotated[str | None, typer.Option(help="results directory (default: runs/quick-<time>)")] = None,
     resume: Annotated[bool, typer.Option(help="continue an interrupted run in --out")] = False,

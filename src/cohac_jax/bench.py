@@ -1,0 +1,120 @@
+"""Benchmarks: what one compiled training chunk costs, per run and summed over runs.
+
+Workloads (issue 6):
+  thesis-pendulum     3-level CoHAC, SPEC defaults, 2-mode pendulum
+  reference-pendulum  the public PyTorch HAC port's pendulum example: 2 levels, H = 20, 2 x 64 networks,
+                      100 updates of batch 100 per level per episode, gamma 0.95 (plain HAC)
+  ant                 Ant Reacher: our env step alone vs raw `mjx.step` of the same model (frame skip 15)
+
+Every figure is a steady-state timing of an already compiled program (compile time is reported
+apart); `update_share` comes from timing the same program with and without its updates, in the same
+process, as a ratio.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cohac_jax import protocol
+from cohac_jax.config import EnvConfig, HacConfig
+from cohac_jax.detector import DetectorConfig
+from cohac_jax.protocol import ExperimentConfig, ProtocolConfig
+
+WORKLOADS = ("thesis-pendulum", "reference-pendulum", "ant")
+
+
+def workload_config(name: str, runs: int, episodes: int) -> ExperimentConfig:
+    if name not in WORKLOADS:
+        raise ValueError(f"bench: unknown workload '{name}'; allowed: {list(WORKLOADS)}")
+    proto = ProtocolConfig(episodes=episodes, test_every=episodes, test_episodes_per_mode=0, chunk_episodes=episodes)
+    seeds = tuple(range(runs))
+    if name == "thesis-pendulum":
+        return ExperimentConfig(agent="cohac", env=EnvConfig(modes="torque_sign"), protocol=proto, seeds=seeds,
+                                detector=DetectorConfig(max_modules=2, known_modes=2))
+    if name == "reference-pendulum":
+        hac = HacConfig(levels=2, horizon=20, hidden=(64, 64), batch_size=100, updates_per_episode=100, gamma=0.95)
+        return ExperimentConfig(agent="hac", env=EnvConfig(modes="stationary"), hac=hac, protocol=proto, seeds=seeds)
+    hac = HacConfig.for_env("ant_reacher", pretrain_episodes=0)
+    return ExperimentConfig(agent="cohac", env=EnvConfig(name="ant_reacher", modes="torque_sign"), hac=hac,
+                            protocol=proto, seeds=seeds, detector=DetectorConfig(max_modules=2, known_modes=2))
+
+
+def _device() -> str:
+    d = jax.devices()[0]
+    return f"{d.platform}:{d.device_kind}"
+
+
+def _peak_memory() -> int | None:
+    stats = jax.devices()[0].memory_stats() if hasattr(jax.devices()[0], "memory_stats") else None
+    return int(stats["peak_bytes_in_use"]) if stats and "peak_bytes_in_use" in stats else None
+
+
+def _time_chunk(cfg: ExperimentConfig) -> tuple[float, float, int, int]:
+    """(compile_s, steady-state seconds, primitive steps, episodes) of one training chunk of `cfg`."""
+    agent = protocol.build_agent(cfg)
+    modes = jnp.asarray(protocol.training_modes(cfg))
+    state = protocol.init_state(agent, cfg)
+    t = time.perf_counter()
+    compiled = protocol.train_chunk.lower(agent, cfg.env.modes, state, modes).compile()
+    compile_s = time.perf_counter() - t
+    state, m = compiled(state, modes)  # warm-up: buffers fill, every code path runs once
+    jax.block_until_ready(m)
+    t = time.perf_counter()
+    state, m = compiled(state, modes)
+    jax.block_until_ready(m)
+    return compile_s, time.perf_counter() - t, int(np.asarray(m["length"]).sum()), int(np.asarray(m["length"]).size)
+
+
+def bench_training(name: str, runs: int, episodes: int) -> dict[str, Any]:
+    cfg = workload_config(name, runs, episodes)
+    compile_s, secs, steps, eps = _time_chunk(cfg)
+    no_upd = cfg.replace(hac=cfg.hac.replace(updates_per_episode=0))
+    _, secs0, steps0, _ = _time_chunk(no_upd)
+    # the no-update variant may run episodes of other lengths: compare time per primitive step
+    update_share = max(0.0, 1.0 - (secs0 / max(steps0, 1)) / (secs / max(steps, 1)))
+    return {
+        "workload": name, "runs": runs, "episodes": episodes, "device": _device(),
+        "steps_per_s_per_run": steps / secs / runs, "steps_per_s_total": steps / secs,
+        "episodes_per_s": eps / secs, "compile_s": compile_s, "update_share": update_share,
+        "peak_bytes": _peak_memory(), "wall_s": secs,
+    }
+
+
+def bench_ant_step(runs: int, actions: int = 5) -> dict[str, Any]:
+    """Our ant env step (frame skip, mode sign, clipping) vs raw `mjx.step` x frame skip, same model."""
+    from mujoco import mjx
+
+    from cohac_jax.envs import make_env, mode_params
+
+    env = make_env("ant_reacher")
+    params = jax.vmap(lambda m: mode_params(env.mode_table("torque_sign"), m))(jnp.zeros((runs,), jnp.int32))
+    goals = jnp.zeros((runs, 3))
+    keys = jax.random.split(jax.random.PRNGKey(0), runs)
+    states = jax.jit(jax.vmap(env.reset))(params, keys, goals)
+    a = jnp.zeros((runs, env.action_dim))
+    ours = jax.jit(jax.vmap(env.step))
+    model = env.mjx_model
+
+    def raw_one(d, act):
+        d = d.replace(ctrl=act)
+        return jax.lax.fori_loop(0, env.frame_skip, lambda _, x: mjx.step(model, x), d)
+
+    raw = jax.jit(jax.vmap(raw_one))
+    out = {"workload": "ant-step", "runs": runs, "device": _device()}
+    for label, fn, args in (("ours", ours, (params, states, a)), ("raw_mjx", raw, (states, a))):
+        t = time.perf_counter()
+        s = fn(*args)
+        jax.block_until_ready(s)
+        out[f"{label}_compile_s"] = time.perf_counter() - t
+        t = time.perf_counter()
+        for _ in range(actions):
+            s = fn(*args)
+        jax.block_until_ready(s)
+        out[f"{label}_physics_steps_per_s_total"] = actions * env.frame_skip * runs / (time.perf_counter() - t)
+    out["ours_vs_raw"] = out["ours_physics_steps_per_s_total"] / out["raw_mjx_physics_steps_per_s_total"]
+    return out

@@ -35,4 +35,4 @@ clean:
 .PHONY: sweep
 # make sweep: every preset at full size (GPU expected); make sweep SMOKE=1: the CPU-sized variants.
 sweep: $(STAMP)
-	$(BIN)/cohac sweep $(if $(SMOKE),--smoke --out runs/sweep-smoke,--out runs/sweep)
+	$(BIN)/cohac sweep $(if $(SMOKE),--smoke --jobs 2 --out runs/sweep-smoke,--out runs/sweep)

@@ -76,3 +76,14 @@ def test_bench_writes_records_with_the_documented_keys(tmp_path):
         assert r["steps_per_s_total"] > 0 and 0 <= r["update_share"] <= 1
     bad = runner.invoke(app, ["bench", "--workload", "cartpole"])
     assert bad.exit_code == 2 and "allowed" in bad.output
+
+
+def test_sweep_runs_presets_in_parallel_processes_and_draws_one_report(tmp_path):
+    out = tmp_path / "sweep"
+    res = runner.invoke(app, ["sweep", "--smoke", "--only", "quick", "--jobs", "2", "--out", str(out),
+                              "--no-progress"])
+    assert res.exit_code == 0, res.output
+    assert (out / "quick-smoke" / "hac" / "tests.csv").exists()
+    assert list((out / "figures" / "quick-smoke").glob("*.png"))
+    res = runner.invoke(app, ["sweep", "--smoke", "--only", "fig9_9", "--out", str(out)])
+    assert res.exit_code == 2 and "unknown presets" in res.output

@@ -120,6 +120,7 @@ def sweep(
     seeds: Annotated[int | None, typer.Option(help="seeds per preset (default: the preset's)")] = None,
     resume: Annotated[bool, typer.Option(help="continue interrupted runs")] = False,
     progress: Annotated[bool, typer.Option()] = True,
+    jobs: Annotated[int, typer.Option(min=1, help="presets trained at once, each in its own process")] = 1,
 ) -> None:
     """Run every preset (full size: GPU expected; --smoke: CPU in minutes), then draw every figure."""
     from cohac_jax import presets
@@ -131,10 +132,42 @@ def sweep(
         if unknown:
             _fail(f"--only {sorted(unknown)}: unknown presets; available: {names}")
         names = [n for n in names if n in wanted]
-    for name in names:
-        p, runs = _resolve(name, seeds, None, [], [])
-        _train_preset(p, runs, os.path.join(out, name), resume, progress, 1)
+    for name in names:  # validate every preset before anything runs
+        _resolve(name, seeds, None, [], [])
+    if jobs == 1:
+        for name in names:
+            p, runs = _resolve(name, seeds, None, [], [])
+            _train_preset(p, runs, os.path.join(out, name), resume, progress, 1)
+    else:
+        _sweep_parallel(names, out, seeds, resume, jobs)
     plot(out)
+
+
+def _sweep_parallel(names: list[str], out: str, seeds: int | None, resume: bool, jobs: int) -> None:
+    """Train presets in `jobs` separate processes (XLA compiles mostly on one core: a sweep of small
+    presets is compile-bound, so processes side by side use the other cores)."""
+    import subprocess
+
+    pending, running, failed = list(names), [], []
+    while pending or running:
+        while pending and len(running) < jobs:
+            name = pending.pop(0)
+            cmd = [sys.executable, "-m", "cohac_jax.cli", "train", "--preset", name, "--out",
+                   os.path.join(out, name), "--no-progress"]
+            cmd += ["--seeds", str(seeds)] if seeds is not None else []
+            cmd += ["--resume"] if resume else []
+            running.append((name, subprocess.Popen(cmd)))
+        for name, proc in list(running):
+            if proc.poll() is not None:
+                running.remove((name, proc))
+                if proc.returncode != 0:
+                    failed.append(name)
+        if running:
+            import time
+
+            time.sleep(0.5)
+    if failed:
+        _fail(f"presets failed: {failed} (their output is above; finished presets are intact)")
 
 
 @app.command()

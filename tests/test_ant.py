@@ -107,15 +107,13 @@ def test_mjx_matches_mujoco_c(env, table):
     q_air[2] = 2.5
     acts = rng.uniform(-1, 1, (2, 8)).astype(np.float32)
     s_air = s0.replace(qpos=jnp.asarray(q_air, jnp.float32))
-    for (qm, vm), (qc, vc) in zip(_mjx_rollout(env, table, s_air, acts), _c_rollout(env, q_air, v0, acts),
-                                  strict=True):
+    for (qm, vm), (qc, vc) in zip(_mjx_rollout(env, table, s_air, acts), _c_rollout(env, q_air, v0, acts), strict=True):
         np.testing.assert_allclose(qm, qc, atol=1e-4)
         np.testing.assert_allclose(vm, vc, atol=1e-4)
 
     # 2) landing from the start pose with zero torque: contacts but no sliding (measured gap ~1e-7).
     acts = np.zeros((2, 8), np.float32)
-    for (qm, vm), (qc, vc) in zip(_mjx_rollout(env, table, s0, acts), _c_rollout(env, q0, v0, acts),
-                                  strict=True):
+    for (qm, vm), (qc, vc) in zip(_mjx_rollout(env, table, s0, acts), _c_rollout(env, q0, v0, acts), strict=True):
         np.testing.assert_allclose(qm, qc, atol=1e-4)
         np.testing.assert_allclose(vm, vc, atol=1e-3)
 
@@ -124,8 +122,7 @@ def test_mjx_matches_mujoco_c(env, table):
     #    ~4); checked at 0.1 / 1.5, which still catches any modelling error (gear 150 instead of 16,
     #    wrong frame skip, wrong sign) by orders of magnitude.
     acts = rng.uniform(-1, 1, (2, 8)).astype(np.float32)
-    for (qm, vm), (qc, vc) in zip(_mjx_rollout(env, table, s0, acts), _c_rollout(env, q0, v0, acts),
-                                  strict=True):
+    for (qm, vm), (qc, vc) in zip(_mjx_rollout(env, table, s0, acts), _c_rollout(env, q0, v0, acts), strict=True):
         np.testing.assert_allclose(qm, qc, atol=0.1)
         np.testing.assert_allclose(vm, vc, atol=1.5)
 
@@ -133,9 +130,9 @@ def test_mjx_matches_mujoco_c(env, table):
 def test_inverted_mode_negates_action(env, table):
     s0 = _start(env, table, seed=3)
     a = np.random.default_rng(1).uniform(-1, 1, (1, 8)).astype(np.float32)
-    (q_inv, v_inv), = _mjx_rollout(env, table, s0, a, mode=1)
-    (q_neg, v_neg), = _mjx_rollout(env, table, s0, -a, mode=0)
-    (q_pos, _), = _mjx_rollout(env, table, s0, a, mode=0)
+    ((q_inv, v_inv),) = _mjx_rollout(env, table, s0, a, mode=1)
+    ((q_neg, v_neg),) = _mjx_rollout(env, table, s0, -a, mode=0)
+    ((q_pos, _),) = _mjx_rollout(env, table, s0, a, mode=0)
     np.testing.assert_array_equal(q_inv, q_neg)  # sign * clip(a) == clip(-a) exactly
     np.testing.assert_array_equal(v_inv, v_neg)
     assert np.abs(q_inv - q_pos).max() > 1e-2  # and the mode does change the motion

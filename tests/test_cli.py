@@ -27,8 +27,9 @@ def test_presets_lists_every_figure():
 
 def test_smoke_preset_end_to_end_with_figures(tmp_path):
     out = str(tmp_path / "quick")
-    res = runner.invoke(app, ["train", "--preset", "quick-smoke", "--out", out, "--no-progress",
-                              "--set", "detector.alpha=0.05"])
+    res = runner.invoke(
+        app, ["train", "--preset", "quick-smoke", "--out", out, "--no-progress", "--set", "detector.alpha=0.05"]
+    )
     assert res.exit_code == 0, res.output
     assert "test success over training" in res.output
     for agent in ("cohac", "hac"):
@@ -49,15 +50,18 @@ def test_smoke_preset_end_to_end_with_figures(tmp_path):
     assert open(os.path.join(out, "hac", "train.csv")).read() == before
 
 
-@pytest.mark.parametrize("args, message", [
-    (["train", "--preset", "fig9_9"], "unknown preset"),
-    (["train", "--preset", "quick-smoke", "--set", "detector.alpah=0.1"], "alpah"),
-    (["train", "--preset", "quick-smoke", "--set", "hac.gamma=3"], "gamma"),
-    (["train", "--preset", "quick-smoke", "--set", "gamma"], "SECTION.FIELD"),
-    (["train", "--preset", "quick-smoke", "--agent", "sac"], "not in preset"),
-    (["train", "--preset", "quick-smoke", "--seeds", "0"], "seeds"),
-    (["plot", "/nonexistent/dir"], "not a directory"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["train", "--preset", "fig9_9"], "unknown preset"),
+        (["train", "--preset", "quick-smoke", "--set", "detector.alpah=0.1"], "alpah"),
+        (["train", "--preset", "quick-smoke", "--set", "hac.gamma=3"], "gamma"),
+        (["train", "--preset", "quick-smoke", "--set", "gamma"], "SECTION.FIELD"),
+        (["train", "--preset", "quick-smoke", "--agent", "sac"], "not in preset"),
+        (["train", "--preset", "quick-smoke", "--seeds", "0"], "seeds"),
+        (["plot", "/nonexistent/dir"], "not a directory"),
+    ],
+)
 def test_bad_input_is_a_clear_error_before_any_compile(args, message):
     res = runner.invoke(app, args)
     assert res.exit_code == 2 and message in res.output, res.output
@@ -65,14 +69,22 @@ def test_bad_input_is_a_clear_error_before_any_compile(args, message):
 
 def test_bench_writes_records_with_the_documented_keys(tmp_path):
     out = tmp_path / "bench.json"
-    res = runner.invoke(app, ["bench", "--workload", "reference-pendulum", "--runs", "2", "--episodes", "1",
-                              "--json", str(out)])
+    res = runner.invoke(
+        app, ["bench", "--workload", "reference-pendulum", "--runs", "2", "--episodes", "1", "--json", str(out)]
+    )
     assert res.exit_code == 0, res.output
     records = json.loads(out.read_text())
     assert [r["runs"] for r in records] == [2]
     for r in records:
-        assert {"runs", "steps_per_s_per_run", "steps_per_s_total", "episodes_per_s", "compile_s", "update_share",
-                "device"} <= set(r)
+        assert {
+            "runs",
+            "steps_per_s_per_run",
+            "steps_per_s_total",
+            "episodes_per_s",
+            "compile_s",
+            "update_share",
+            "device",
+        } <= set(r)
         assert r["steps_per_s_total"] > 0 and 0 <= r["update_share"] <= 1
     bad = runner.invoke(app, ["bench", "--workload", "cartpole"])
     assert bad.exit_code == 2 and "allowed" in bad.output
@@ -80,8 +92,7 @@ def test_bench_writes_records_with_the_documented_keys(tmp_path):
 
 def test_sweep_runs_presets_in_parallel_processes_and_draws_one_report(tmp_path):
     out = tmp_path / "sweep"
-    res = runner.invoke(app, ["sweep", "--smoke", "--only", "quick", "--jobs", "2", "--out", str(out),
-                              "--no-progress"])
+    res = runner.invoke(app, ["sweep", "--smoke", "--only", "quick", "--jobs", "2", "--out", str(out), "--no-progress"])
     assert res.exit_code == 0, res.output
     assert (out / "quick-smoke" / "hac" / "tests.csv").exists()
     assert list((out / "figures" / "quick-smoke").glob("*.png"))

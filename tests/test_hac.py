@@ -216,8 +216,9 @@ def test_short_training_makes_the_bottom_level_reach_nearby_subgoals_more_often(
 
     cfg = TrainConfig(
         env=EnvConfig(modes="stationary", max_actions=100),
-        hac=HacConfig(levels=2, horizon=10, hidden=(64, 64), batch_size=128, updates_per_episode=20,
-                      buffer_episodes=40),
+        hac=HacConfig(
+            levels=2, horizon=10, hidden=(64, 64), batch_size=128, updates_per_episode=20, buffer_episodes=40
+        ),
         episodes=40,
     )
     hac = H.setup(cfg)
@@ -225,8 +226,9 @@ def test_short_training_makes_the_bottom_level_reach_nearby_subgoals_more_often(
     params = mode_params(env.mode_table("stationary"), 0)
     k1, k2, k3 = jax.random.split(jax.random.PRNGKey(9), 3)
     n = 500
-    start = PendulumState(jax.random.uniform(k1, (n,), minval=-np.pi, maxval=np.pi),
-                          jax.random.uniform(k2, (n,), minval=-3.0, maxval=3.0))
+    start = PendulumState(
+        jax.random.uniform(k1, (n,), minval=-np.pi, maxval=np.pi), jax.random.uniform(k2, (n,), minval=-3.0, maxval=3.0)
+    )
     offset = jax.random.uniform(k3, (n, 2), minval=jnp.array([-0.4, -1.5]), maxval=jnp.array([0.4, 1.5]))
     goal = env.project_subgoal(jax.vmap(env.observe)(start)) + offset
     thr = jnp.asarray(env.subgoal_thresholds)

@@ -27,8 +27,11 @@ def make_results(path, agent, n_modes=2, quality=0.8, seed=0, windows=True, alia
     os.makedirs(path, exist_ok=True)
     cfg = {
         "agent": agent,
-        "env": {"name": "pendulum", "modes": {2: "torque_sign", 3: "mass"}.get(n_modes, "torque_sign"),
-                "switch_every": SWITCH},
+        "env": {
+            "name": "pendulum",
+            "modes": {2: "torque_sign", 3: "mass"}.get(n_modes, "torque_sign"),
+            "switch_every": SWITCH,
+        },
         "protocol": {"episodes": EPISODES, "test_every": 20, "test_episodes_per_mode": 10},
         "detector": {"window": WINDOW, "max_modules": max_modules or n_modes},
         "seeds": list(SEEDS),
@@ -41,26 +44,55 @@ def make_results(path, agent, n_modes=2, quality=0.8, seed=0, windows=True, alia
         for phase, after in enumerate(range(0, EPISODES + 1, 20)):
             for m in range(n_modes):
                 p = min(1.0, quality * after / EPISODES + rng.uniform(0, 0.15))
-                tests.append(dict(chunk=phase, seed=s, run=run, phase=phase, after_episodes=after, mode=m,
-                                  success=p, mean_length=200 * (1 - p) + rng.uniform(5, 20)))
+                tests.append(
+                    dict(
+                        chunk=phase,
+                        seed=s,
+                        run=run,
+                        phase=phase,
+                        after_episodes=after,
+                        mode=m,
+                        success=p,
+                        mean_length=200 * (1 - p) + rng.uniform(5, 20),
+                    )
+                )
         step = 0
         for ep in range(EPISODES):
             mode = (ep // SWITCH) % n_modes
             length = int(rng.integers(20, 200) * (1.2 - ep / EPISODES))
             module = int(perm[mode]) if rng.uniform() < quality else int(rng.integers(0, n_modes))
-            row = dict(chunk=ep // 20, seed=s, run=run, episode=ep, length=length, success=int(rng.uniform() < 0.5),
-                       true_mode=mode, active_module=module)
+            row = dict(
+                chunk=ep // 20,
+                seed=s,
+                run=run,
+                episode=ep,
+                length=length,
+                success=int(rng.uniform() < 0.5),
+                true_mode=mode,
+                active_module=module,
+            )
             for k in range(max_modules or n_modes):
                 row[f"steps_module_{k}"] = length if k == module else 0
-            row.update(critic_loss_0=rng.uniform(), actor_loss_0=-rng.uniform(), q_mean_0=-rng.uniform(),
-                       buffer_0=ep * 100)
+            row.update(
+                critic_loss_0=rng.uniform(), actor_loss_0=-rng.uniform(), q_mean_0=-rng.uniform(), buffer_0=ep * 100
+            )
             train.append(row)
             # windows close every WINDOW primitive steps of the run (they run across episodes)
             n_close = (step + length) // WINDOW - step // WINDOW
             for _ in range(n_close):
-                wins.append(dict(chunk=ep // 20, seed=s, run=run, episode=ep, true_mode=mode, active=module,
-                                 loss=float(np.exp(-ep / 40) + rng.uniform(0.01, 0.05)),
-                                 n_live=min(n_modes, 1 + ep // 10), spawned=False))
+                wins.append(
+                    dict(
+                        chunk=ep // 20,
+                        seed=s,
+                        run=run,
+                        episode=ep,
+                        true_mode=mode,
+                        active=module,
+                        loss=float(np.exp(-ep / 40) + rng.uniform(0.01, 0.05)),
+                        n_live=min(n_modes, 1 + ep // 10),
+                        spawned=False,
+                    )
+                )
             step += length
     pd.DataFrame(tests).to_csv(os.path.join(path, "tests.csv"), index=False)
     pd.DataFrame(train).to_csv(os.path.join(path, "train.csv"), index=False)
@@ -73,9 +105,15 @@ def make_results(path, agent, n_modes=2, quality=0.8, seed=0, windows=True, alia
 
 
 AGENTS = {  # agent -> (detector windows?, quality)
-    "cohac": (True, 0.9), "hac": (False, 0.4), "ddpg": (False, 0.3), "flat_cohac": (True, 0.5),
-    "oracle": (False, 1.0), "onehot": (False, 0.45), "cohac_buffer": (True, 0.5),
-    "cohac_linear": (True, 0.9), "cohac_mlp": (True, 0.7),
+    "cohac": (True, 0.9),
+    "hac": (False, 0.4),
+    "ddpg": (False, 0.3),
+    "flat_cohac": (True, 0.5),
+    "oracle": (False, 1.0),
+    "onehot": (False, 0.45),
+    "cohac_buffer": (True, 0.5),
+    "cohac_linear": (True, 0.9),
+    "cohac_mlp": (True, 0.7),
 }
 
 
@@ -117,8 +155,15 @@ def test_episode_starts_lay_episodes_end_to_end():
 
 
 def test_global_steps_one_run_sorted():
-    train = pd.DataFrame({"run": [0, 1, 0, 0, 1], "episode": [2, 0, 0, 1, 1], "length": [30, 99, 10, 20, 99],
-                          "true_mode": [0, 0, 0, 1, 1], "active_module": [1, 1, 1, 0, 0]})
+    train = pd.DataFrame(
+        {
+            "run": [0, 1, 0, 0, 1],
+            "episode": [2, 0, 0, 1, 1],
+            "length": [30, 99, 10, 20, 99],
+            "true_mode": [0, 0, 0, 1, 1],
+            "active_module": [1, 1, 1, 0, 0],
+        }
+    )
     g = P.global_steps(train, run=0)
     np.testing.assert_array_equal(g["episode"], [0, 1, 2])
     np.testing.assert_array_equal(g["start"], [0, 10, 30])
@@ -136,8 +181,9 @@ def test_place_windows_with_and_without_window_size():
 
 
 def test_trace_segments_matches_modules_to_modes():
-    train = pd.DataFrame({"run": 0, "episode": [0, 1, 2], "length": [10, 20, 5], "true_mode": [0, 1, 0],
-                          "active_module": [1, 0, 0]})
+    train = pd.DataFrame(
+        {"run": 0, "episode": [0, 1, 2], "length": [10, 20, 5], "true_mode": [0, 1, 0], "active_module": [1, 0, 0]}
+    )
     seg, mapping = P.trace_segments(train, run=0)
     assert mapping == {1: 0, 0: 1}  # 10 + 20 agreeing steps beats 5
     np.testing.assert_array_equal(seg["start"], [0, 10, 30])
@@ -163,8 +209,9 @@ def test_trace_segments_from_windows_on_the_step_axis():
 
 
 def test_unmatched_modules_get_their_own_rows():
-    train = pd.DataFrame({"run": 0, "episode": range(4), "length": 10, "true_mode": [0, 0, 1, 1],
-                          "active_module": [3, 3, 0, 4]})
+    train = pd.DataFrame(
+        {"run": 0, "episode": range(4), "length": 10, "true_mode": [0, 0, 1, 1], "active_module": [3, 3, 0, 4]}
+    )
     seg, mapping = P.trace_segments(train, n_modes=2)
     assert mapping == {3: 0, 0: 1}
     np.testing.assert_array_equal(seg["predicted"], [0, 0, 1, 2])  # module 4: unmatched, drawn at row n_modes

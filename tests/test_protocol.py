@@ -101,8 +101,9 @@ def test_kill_at_random_moments_and_resume_equals_uninterrupted(tmp_path):
     assert kills >= 1
     for table in ("tests", "train"):
         pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "ref" / f"{table}.csv"), pd.read_csv(out / f"{table}.csv"))
-        pd.testing.assert_frame_equal(ref[table].reset_index(drop=True), res[table].reset_index(drop=True),
-                                      check_dtype=False)
+        pd.testing.assert_frame_equal(
+            ref[table].reset_index(drop=True), res[table].reset_index(drop=True), check_dtype=False
+        )
 
 
 def test_output_dir_is_protected(tmp_path):

@@ -38,8 +38,11 @@ def test_a_nan_stops_the_run_at_the_next_chunk_and_keeps_what_was_written(tmp_pa
     monkeypatch.setattr(protocol, "train_chunk", real)
     done = protocol.run(cfg, out=str(tmp_path), resume=True, progress=False)  # resumes from the last good one
     ref = protocol.run(cfg, progress=False)
-    pd.testing.assert_frame_equal(done["train"].drop(columns="chunk").reset_index(drop=True),
-                                  ref["train"].drop(columns="chunk").reset_index(drop=True), check_dtype=False)
+    pd.testing.assert_frame_equal(
+        done["train"].drop(columns="chunk").reset_index(drop=True),
+        ref["train"].drop(columns="chunk").reset_index(drop=True),
+        check_dtype=False,
+    )
 
 
 def test_two_runs_cannot_share_an_output_directory(tmp_path):
@@ -55,8 +58,14 @@ def test_two_runs_cannot_share_an_output_directory(tmp_path):
 SECTIONS = {"env": EnvConfig, "hac": HacConfig, "detector": DetectorConfig, "protocol": ProtocolConfig}
 # values no field of any section accepts: negative numbers, NaN, infinities, an unknown string, a list of
 # non-positive sizes
-BAD_VALUES = st.one_of(st.integers(-10**6, -1), st.floats(max_value=-1e-9), st.just(float("nan")),
-                       st.just(float("inf")), st.just("x"), st.lists(st.integers(-3, 0), min_size=1, max_size=3))
+BAD_VALUES = st.one_of(
+    st.integers(-(10**6), -1),
+    st.floats(max_value=-1e-9),
+    st.just(float("nan")),
+    st.just(float("inf")),
+    st.just("x"),
+    st.lists(st.integers(-3, 0), min_size=1, max_size=3),
+)
 
 
 @settings(max_examples=150, deadline=None)
@@ -69,8 +78,15 @@ def test_random_invalid_fields_are_rejected_with_the_field_named(section, data, 
 
 
 @settings(max_examples=40, deadline=None)
-@given(episodes=st.integers(1, 5000), test_every=st.integers(1, 500), per_mode=st.integers(0, 300),
-       levels=st.integers(1, 4), horizon=st.integers(1, 20), alpha=st.floats(0, 1), phi=st.floats(0, 1))
+@given(
+    episodes=st.integers(1, 5000),
+    test_every=st.integers(1, 500),
+    per_mode=st.integers(0, 300),
+    levels=st.integers(1, 4),
+    horizon=st.integers(1, 20),
+    alpha=st.floats(0, 1),
+    phi=st.floats(0, 1),
+)
 def test_random_valid_configs_construct(episodes, test_every, per_mode, levels, horizon, alpha, phi):
     cfg = ExperimentConfig(
         agent="cohac",
@@ -89,8 +105,11 @@ def test_random_bad_command_line_overrides_are_rejected(section, data, value):
     from cohac_jax import presets
 
     field = data.draw(st.sampled_from([f.name for f in dataclasses.fields(SECTIONS[section])]))
-    text = json.dumps(value) if not isinstance(value, float) or value == value and abs(value) != float("inf") \
+    text = (
+        json.dumps(value)
+        if not isinstance(value, float) or value == value and abs(value) != float("inf")
         else str(value)
+    )
     cfg = presets.get("quick-smoke").runs[0][1]
     with pytest.raises(ConfigError, match=field):
         presets.apply_overrides(cfg, [f"{section}.{field}={text}"])

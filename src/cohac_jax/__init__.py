@@ -12,5 +12,17 @@ from cohac_jax.protocol import ExperimentConfig, ProtocolConfig
 Config = ExperimentConfig
 
 __version__ = "0.1.0"
-__all__ = ["Config", "ConfigError", "DetectorConfig", "EnvConfig", "ExperimentConfig", "HacConfig",
-           "ProtocolConfig", "Results", "evaluate", "load", "presets", "train"]
+__all__ = [
+    "Config",
+    "ConfigError",
+    "DetectorConfig",
+    "EnvConfig",
+    "ExperimentConfig",
+    "HacConfig",
+    "ProtocolConfig",
+    "Results",
+    "evaluate",
+    "load",
+    "presets",
+    "train",
+]

@@ -1,10 +1,10 @@
 """The programmatic API: `import cohac_jax` and train, evaluate or load in-process.
 
-    import cohac_jax
-    cfg = cohac_jax.presets.get("quick").runs[0][1]          # an ExperimentConfig
-    cfg = cfg.replace(detector=cfg.detector.replace(alpha=0.05), seeds=(0, 1, 2))
-    res = cohac_jax.train(cfg)                                 # Results: DataFrames + final state
-    res.tests.groupby("after_episodes")["success"].mean()
+import cohac_jax
+cfg = cohac_jax.presets.get("quick").runs[0][1]          # an ExperimentConfig
+cfg = cfg.replace(detector=cfg.detector.replace(alpha=0.05), seeds=(0, 1, 2))
+res = cohac_jax.train(cfg)                                 # Results: DataFrames + final state
+res.tests.groupby("after_episodes")["success"].mean()
 """
 
 from __future__ import annotations
@@ -32,8 +32,13 @@ class Results:
     state: Any = None  # batched TrainState (None when loaded from disk)
 
 
-def train(config: ExperimentConfig, seeds: tuple[int, ...] | list[int] | None = None, out: str | None = None,
-          resume: bool = False, progress: bool = False) -> Results:
+def train(
+    config: ExperimentConfig,
+    seeds: tuple[int, ...] | list[int] | None = None,
+    out: str | None = None,
+    resume: bool = False,
+    progress: bool = False,
+) -> Results:
     """Run the whole protocol of `config` (for `seeds`, default the config's) in-process.
 
     With `out`, results and checkpoints are also written there (see `cohac train`)."""
@@ -49,8 +54,9 @@ def evaluate(result: Results, episodes_per_mode: int = 200, phase: int = 10_000)
         raise ValueError("evaluate needs an in-process result (train(...)); a loaded one has no state")
     cfg = result.config
     agent = protocol.build_agent(cfg)
-    m = protocol.test_phase(agent, cfg.env.modes, cfg.env.n_modes, episodes_per_mode, result.state,
-                            protocol.test_keys(cfg, phase))
+    m = protocol.test_phase(
+        agent, cfg.env.modes, cfg.env.n_modes, episodes_per_mode, result.state, protocol.test_keys(cfg, phase)
+    )
     m = jax.tree_util.tree_map(np.asarray, m)
     return results.test_rows(m, cfg.seeds, phase, int(cfg.protocol.episodes), chunk=-1)
 

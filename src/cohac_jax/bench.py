@@ -34,14 +34,25 @@ def workload_config(name: str, runs: int, episodes: int) -> ExperimentConfig:
     proto = ProtocolConfig(episodes=episodes, test_every=episodes, test_episodes_per_mode=0, chunk_episodes=episodes)
     seeds = tuple(range(runs))
     if name == "thesis-pendulum":
-        return ExperimentConfig(agent="cohac", env=EnvConfig(modes="torque_sign"), protocol=proto, seeds=seeds,
-                                detector=DetectorConfig(max_modules=2, known_modes=2))
+        return ExperimentConfig(
+            agent="cohac",
+            env=EnvConfig(modes="torque_sign"),
+            protocol=proto,
+            seeds=seeds,
+            detector=DetectorConfig(max_modules=2, known_modes=2),
+        )
     if name == "reference-pendulum":
         hac = HacConfig(levels=2, horizon=20, hidden=(64, 64), batch_size=100, updates_per_episode=100, gamma=0.95)
         return ExperimentConfig(agent="hac", env=EnvConfig(modes="stationary"), hac=hac, protocol=proto, seeds=seeds)
     hac = HacConfig.for_env("ant_reacher", pretrain_episodes=0)
-    return ExperimentConfig(agent="cohac", env=EnvConfig(name="ant_reacher", modes="torque_sign"), hac=hac,
-                            protocol=proto, seeds=seeds, detector=DetectorConfig(max_modules=2, known_modes=2))
+    return ExperimentConfig(
+        agent="cohac",
+        env=EnvConfig(name="ant_reacher", modes="torque_sign"),
+        hac=hac,
+        protocol=proto,
+        seeds=seeds,
+        detector=DetectorConfig(max_modules=2, known_modes=2),
+    )
 
 
 def _device() -> str:
@@ -78,10 +89,17 @@ def bench_training(name: str, runs: int, episodes: int) -> dict[str, Any]:
     # the no-update variant may run episodes of other lengths: compare time per primitive step
     update_share = max(0.0, 1.0 - (secs0 / max(steps0, 1)) / (secs / max(steps, 1)))
     return {
-        "workload": name, "runs": runs, "episodes": episodes, "device": _device(),
-        "steps_per_s_per_run": steps / secs / runs, "steps_per_s_total": steps / secs,
-        "episodes_per_s": eps / secs, "compile_s": compile_s, "update_share": update_share,
-        "peak_bytes": _peak_memory(), "wall_s": secs,
+        "workload": name,
+        "runs": runs,
+        "episodes": episodes,
+        "device": _device(),
+        "steps_per_s_per_run": steps / secs / runs,
+        "steps_per_s_total": steps / secs,
+        "episodes_per_s": eps / secs,
+        "compile_s": compile_s,
+        "update_share": update_share,
+        "peak_bytes": _peak_memory(),
+        "wall_s": secs,
     }
 
 

@@ -49,8 +49,9 @@ class Checkpointer:
         )
 
     def save(self, step: int, state: PyTree, meta: dict) -> None:
-        self.manager.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(_pack(state)),
-                                                         meta=ocp.args.JsonSave(meta)))
+        self.manager.save(
+            step, args=ocp.args.Composite(state=ocp.args.StandardSave(_pack(state)), meta=ocp.args.JsonSave(meta))
+        )
         self.manager.wait_until_finished()
 
     def latest(self) -> int | None:

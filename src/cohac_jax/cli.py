@@ -152,8 +152,17 @@ def _sweep_parallel(names: list[str], out: str, seeds: int | None, resume: bool,
     while pending or running:
         while pending and len(running) < jobs:
             name = pending.pop(0)
-            cmd = [sys.executable, "-m", "cohac_jax.cli", "train", "--preset", name, "--out",
-                   os.path.join(out, name), "--no-progress"]
+            cmd = [
+                sys.executable,
+                "-m",
+                "cohac_jax.cli",
+                "train",
+                "--preset",
+                name,
+                "--out",
+                os.path.join(out, name),
+                "--no-progress",
+            ]
             cmd += ["--seeds", str(seeds)] if seeds is not None else []
             cmd += ["--resume"] if resume else []
             running.append((name, subprocess.Popen(cmd)))
@@ -232,18 +241,24 @@ def bench(
     except (ValueError, AssertionError):
         _fail(f"--runs {runs!r}: expected positive ints separated by commas, e.g. 1,8,64")
     records = []
-    typer.echo(f"{'runs':>5} {'steps/s/run':>12} {'steps/s total':>14} {'episodes/s':>11} {'compile s':>10} "
-               f"{'update share':>13}  device")
+    typer.echo(
+        f"{'runs':>5} {'steps/s/run':>12} {'steps/s total':>14} {'episodes/s':>11} {'compile s':>10} "
+        f"{'update share':>13}  device"
+    )
     for n in counts:
         r = B.bench_training(workload, n, episodes)
         records.append(r)
-        typer.echo(f"{n:>5} {r['steps_per_s_per_run']:>12.0f} {r['steps_per_s_total']:>14.0f} "
-                   f"{r['episodes_per_s']:>11.2f} {r['compile_s']:>10.1f} {r['update_share']:>13.2f}  {r['device']}")
+        typer.echo(
+            f"{n:>5} {r['steps_per_s_per_run']:>12.0f} {r['steps_per_s_total']:>14.0f} "
+            f"{r['episodes_per_s']:>11.2f} {r['compile_s']:>10.1f} {r['update_share']:>13.2f}  {r['device']}"
+        )
         if workload == "ant":
             s = B.bench_ant_step(n)
             records.append(s)
-            typer.echo(f"      env step alone: {s['ours_physics_steps_per_s_total']:.0f} physics steps/s, raw mjx "
-                       f"{s['raw_mjx_physics_steps_per_s_total']:.0f} (ratio {s['ours_vs_raw']:.2f})")
+            typer.echo(
+                f"      env step alone: {s['ours_physics_steps_per_s_total']:.0f} physics steps/s, raw mjx "
+                f"{s['raw_mjx_physics_steps_per_s_total']:.0f} (ratio {s['ours_vs_raw']:.2f})"
+            )
         if json_out:
             atomic_write_json(json_out, records)
 

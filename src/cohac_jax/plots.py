@@ -238,8 +238,12 @@ class _Pick:
             else:
                 self.runs[key] = got
         if self.missing:
-            log.warning("figure %s: skipping missing agent(s) %s (have: %s)", figure, ", ".join(self.missing),
-                        ", ".join(avail) or "nothing")
+            log.warning(
+                "figure %s: skipping missing agent(s) %s (have: %s)",
+                figure,
+                ", ".join(self.missing),
+                ", ".join(avail) or "nothing",
+            )
 
     def only(self, *keys: str) -> dict[str, Results]:
         return {k: self.runs[k] for k in keys if k in self.runs}
@@ -337,8 +341,9 @@ def _band(per_run: pd.DataFrame, stat: str) -> tuple[np.ndarray, np.ndarray, np.
     return mean, mean - half, mean + half
 
 
-def _plot_band(ax: Axes, x, center, lo, hi, label: str, color: str, clip: tuple[float, float] | None = None,
-               **kw) -> None:
+def _plot_band(
+    ax: Axes, x, center, lo, hi, label: str, color: str, clip: tuple[float, float] | None = None, **kw
+) -> None:
     ax.plot(x, center, label=label, color=color, lw=kw.pop("lw", 1.6), **kw)
     if clip is not None:  # display only: a t-interval of rates can leave [0, 1]
         lo, hi = np.clip(lo, *clip), np.clip(hi, *clip)
@@ -363,8 +368,15 @@ def _test_curve(tests: pd.DataFrame, column: str, mode: int | None = None) -> pd
     return df.groupby([x, r])[v].mean().unstack(r).sort_index()
 
 
-def _curves(ax: Axes, results_by_label: Mapping[str, Any], column: str, mode: int | None, stat: str,
-            names: Mapping[str, str] | None, **kw) -> list[str]:
+def _curves(
+    ax: Axes,
+    results_by_label: Mapping[str, Any],
+    column: str,
+    mode: int | None,
+    stat: str,
+    names: Mapping[str, str] | None,
+    **kw,
+) -> list[str]:
     drawn = []
     for i, (label, res) in enumerate(results_by_label.items()):
         res = _as_results(res)
@@ -391,9 +403,15 @@ def _finish(ax: Axes, drawn: Sequence[str], legend: bool = True, loc: str = "bes
 # building blocks
 
 
-def success_over_training(ax: Axes, results_by_label: Mapping[str, Any], mode: int | None = None,
-                          stat: str = "mean", names: Mapping[str, str] | None = None, legend: bool = True,
-                          **kw) -> list[str]:
+def success_over_training(
+    ax: Axes,
+    results_by_label: Mapping[str, Any],
+    mode: int | None = None,
+    stat: str = "mean",
+    names: Mapping[str, str] | None = None,
+    legend: bool = True,
+    **kw,
+) -> list[str]:
     """Test success rate per test phase over training episodes, one line + 95% band per label.
 
     `results_by_label`: label -> results directory or loaded results. `mode`: one mode only (None:
@@ -407,9 +425,15 @@ def success_over_training(ax: Axes, results_by_label: Mapping[str, Any], mode: i
     return drawn
 
 
-def length_over_training(ax: Axes, results_by_label: Mapping[str, Any], mode: int | None = None,
-                         stat: str = "mean", names: Mapping[str, str] | None = None, legend: bool = True,
-                         **kw) -> list[str]:
+def length_over_training(
+    ax: Axes,
+    results_by_label: Mapping[str, Any],
+    mode: int | None = None,
+    stat: str = "mean",
+    names: Mapping[str, str] | None = None,
+    legend: bool = True,
+    **kw,
+) -> list[str]:
     """Mean test episode length (primitive steps) per test phase over training episodes, with 95% band."""
     drawn = _curves(ax, results_by_label, "mean_length", mode, stat, names, **kw)
     ax.set_xlabel("training episodes")
@@ -419,9 +443,14 @@ def length_over_training(ax: Axes, results_by_label: Mapping[str, Any], mode: in
     return drawn
 
 
-def train_length_over_training(ax: Axes, results_by_label: Mapping[str, Any], smooth: int = 1,
-                               stat: str = "mean", names: Mapping[str, str] | None = None,
-                               legend: bool = True) -> list[str]:
+def train_length_over_training(
+    ax: Axes,
+    results_by_label: Mapping[str, Any],
+    smooth: int = 1,
+    stat: str = "mean",
+    names: Mapping[str, str] | None = None,
+    legend: bool = True,
+) -> list[str]:
     """Training-episode length per training episode (train.csv), mean over runs with 95% band; `smooth`
     > 1 applies a centred rolling mean over that many episodes to each run first."""
     drawn = []
@@ -439,15 +468,17 @@ def train_length_over_training(ax: Axes, results_by_label: Mapping[str, Any], sm
         _plot_band(ax, table.index.to_numpy(), c, lo, hi, _display(label, names), _color(label, i), lw=1.0)
         drawn.append(label)
     ax.set_xlabel("training episode")
-    ax.set_ylabel("training episode length (primitive steps)"
-                  + (f"\nrolling mean over {smooth} episodes" if smooth > 1 else ""))
+    ax.set_ylabel(
+        "training episode length (primitive steps)" + (f"\nrolling mean over {smooth} episodes" if smooth > 1 else "")
+    )
     ax.set_ylim(bottom=0)
     _finish(ax, drawn, legend)
     return drawn
 
 
-def mode_change_markers(ax: Axes, switch_every: int | None, episodes: int | None, label: str = "mode change",
-                        **kw) -> int:
+def mode_change_markers(
+    ax: Axes, switch_every: int | None, episodes: int | None, label: str = "mode change", **kw
+) -> int:
     """Dotted vertical lines at every mode change (multiples of `switch_every` below `episodes`).
     Returns the number of lines drawn (0 when either argument is missing)."""
     if not switch_every or not episodes:
@@ -523,8 +554,9 @@ def _match(pred: np.ndarray, true: np.ndarray, weight: np.ndarray, n_modes: int)
     return {int(i): int(j) for i, j in zip(rows, cols, strict=True) if conf[i, j] > 0}
 
 
-def trace_segments(data: Any, run: int = 0, train: pd.DataFrame | None = None, window: int | None = None,
-                   n_modes: int | None = None) -> tuple[pd.DataFrame, dict[int, int]]:
+def trace_segments(
+    data: Any, run: int = 0, train: pd.DataFrame | None = None, window: int | None = None, n_modes: int | None = None
+) -> tuple[pd.DataFrame, dict[int, int]]:
     """One run's detector prediction vs true mode as constant segments on the global-step axis.
 
     `data`: a windows table (an 'active' column; placed with `place_windows`, a window's module holds from
@@ -588,13 +620,28 @@ def trace_segments(data: Any, run: int = 0, train: pd.DataFrame | None = None, w
     unmatched = sorted(set(np.unique(mod[mod >= 0]).tolist()) - set(mapping))
     extra = {m: n_modes + j for j, m in enumerate(unmatched)}
     pred = np.array([mapping.get(int(m), extra.get(int(m), -1)) for m in mod], dtype=np.int64)
-    seg = pd.DataFrame({"start": edges[:-1], "end": edges[1:], "true_mode": true, "module": mod,
-                        "predicted": pred, "wrong": (true >= 0) & (pred != true)})
+    seg = pd.DataFrame(
+        {
+            "start": edges[:-1],
+            "end": edges[1:],
+            "true_mode": true,
+            "module": mod,
+            "predicted": pred,
+            "wrong": (true >= 0) & (pred != true),
+        }
+    )
     return seg, mapping
 
 
-def mode_trace(ax: Axes, data: Any, run: int = 0, train: pd.DataFrame | None = None, window: int | None = None,
-               n_modes: int | None = None, title: bool = True) -> dict[str, Any]:
+def mode_trace(
+    ax: Axes,
+    data: Any,
+    run: int = 0,
+    train: pd.DataFrame | None = None,
+    window: int | None = None,
+    n_modes: int | None = None,
+    title: bool = True,
+) -> dict[str, Any]:
     """Predicted vs true mode of one run over global primitive steps (see `trace_segments` for `data`).
 
     The true mode is drawn thick in blue, the matched prediction thin in orange on top of it, and the
@@ -604,8 +651,7 @@ def mode_trace(ax: Axes, data: Any, run: int = 0, train: pd.DataFrame | None = N
         seg, mapping = trace_segments(data, run, train, window, n_modes)
     except ValueError as e:
         log.warning("mode trace skipped: %s", e)
-        ax.text(0.5, 0.5, f"no trace: {e}", transform=ax.transAxes, ha="center", va="center", color="gray",
-                wrap=True)
+        ax.text(0.5, 0.5, f"no trace: {e}", transform=ax.transAxes, ha="center", va="center", color="gray", wrap=True)
         return {"accuracy": float("nan"), "mapping": {}, "segments": pd.DataFrame()}
     edges = np.concatenate([seg["start"].to_numpy(), seg["end"].to_numpy()[-1:]])
     dur = np.diff(edges)
@@ -614,12 +660,22 @@ def mode_trace(ax: Axes, data: Any, run: int = 0, train: pd.DataFrame | None = N
     n_true = max(int(seg["true_mode"].max()) + 1, n_modes or 0, 1)
     wrong = seg["wrong"].to_numpy()
     if wrong.any():
-        ax.fill_between(np.repeat(edges, 2)[1:-1], 0, 1, where=np.repeat(wrong, 2), step=None,
-                        transform=ax.get_xaxis_transform(), color=_WRONG_COLOR, alpha=0.15, linewidth=0,
-                        label="detector wrong")
+        ax.fill_between(
+            np.repeat(edges, 2)[1:-1],
+            0,
+            1,
+            where=np.repeat(wrong, 2),
+            step=None,
+            transform=ax.get_xaxis_transform(),
+            color=_WRONG_COLOR,
+            alpha=0.15,
+            linewidth=0,
+            label="detector wrong",
+        )
     ax.stairs(seg["true_mode"].to_numpy(), edges, baseline=None, color=_TRUE_COLOR, lw=3.0, label="true mode")
-    ax.stairs(seg["predicted"].to_numpy(), edges, baseline=None, color=_PRED_COLOR, lw=1.4,
-              label="predicted (matched module)")
+    ax.stairs(
+        seg["predicted"].to_numpy(), edges, baseline=None, color=_PRED_COLOR, lw=1.4, label="predicted (matched module)"
+    )
     top = int(max(seg["predicted"].max(), n_true - 1))
     ticks = list(range(top + 1))
     inv = {v: k for k, v in mapping.items()}
@@ -666,17 +722,24 @@ def _per_episode_window_stat(results_by_label: Mapping[str, Any], key: str, bin_
         yield i, label, table, b
 
 
-def module_loss(ax: Axes, results_by_label: Mapping[str, Any], bin_episodes: int | None = None,
-                stat: str = "mean", names: Mapping[str, str] | None = None, logy: bool = True,
-                legend: bool = True) -> list[str]:
+def module_loss(
+    ax: Axes,
+    results_by_label: Mapping[str, Any],
+    bin_episodes: int | None = None,
+    stat: str = "mean",
+    names: Mapping[str, str] | None = None,
+    logy: bool = True,
+    legend: bool = True,
+) -> list[str]:
     """The active module's window loss (windows.csv) over training: per run the mean over the windows of
     `bin_episodes` consecutive episodes (default: about 60 bins), then mean over runs with 95% band."""
     drawn, b, centers = [], None, []
     for i, label, table, bins in _per_episode_window_stat(results_by_label, "loss", bin_episodes):
         b = bins
         c, lo, hi = _band(table, stat)
-        _plot_band(ax, table.index.to_numpy(), c, lo, hi, _display(label, names), _color(label, i),
-                   clip=(0.0, np.inf))  # a Huber loss is >= 0
+        _plot_band(
+            ax, table.index.to_numpy(), c, lo, hi, _display(label, names), _color(label, i), clip=(0.0, np.inf)
+        )  # a Huber loss is >= 0
         drawn.append(label)
         centers.append(c[np.isfinite(c)])
     ax.set_xlabel("training episode")
@@ -689,8 +752,13 @@ def module_loss(ax: Axes, results_by_label: Mapping[str, Any], bin_episodes: int
     return drawn
 
 
-def live_modules_over_training(ax: Axes, results_by_label: Mapping[str, Any], bin_episodes: int | None = None,
-                               names: Mapping[str, str] | None = None, legend: bool = True) -> list[str]:
+def live_modules_over_training(
+    ax: Axes,
+    results_by_label: Mapping[str, Any],
+    bin_episodes: int | None = None,
+    names: Mapping[str, str] | None = None,
+    legend: bool = True,
+) -> list[str]:
     """Number of live detector modules (windows.csv n_live) over training, mean over runs with 95% band."""
     drawn = []
     for i, label, table, _ in _per_episode_window_stat(results_by_label, "n_live", bin_episodes):
@@ -759,8 +827,9 @@ def _trace_figure(preset: Source, out, figure: str, title: str, agent_candidates
         return _save(fig, out, title, pick.missing)
     cfg = res["config"]
     mode_trace(axes[0, 0], res, run=run, n_modes=_n_modes(cfg, res))
-    return _save(fig, out, f"{title}: {_display(agent_candidates[0])}, {_env_title(cfg, _n_modes(cfg, res))}",
-                 pick.missing)
+    return _save(
+        fig, out, f"{title}: {_display(agent_candidates[0])}, {_env_title(cfg, _n_modes(cfg, res))}", pick.missing
+    )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -801,14 +870,12 @@ def fig_5_5(preset: Source, out: str | os.PathLike, smooth: int = 10) -> str:
 
 def fig_5_6(preset: Source, out: str | os.PathLike, stat: str = "mean") -> str:
     """CoHAC vs the oracle (true mode instead of the detector), pendulum: success and length."""
-    return _success_length(preset, out, "5.6", "Figure 5.6: CoHAC vs perfect context detector", _VS_ORACLE,
-                           stat=stat)
+    return _success_length(preset, out, "5.6", "Figure 5.6: CoHAC vs perfect context detector", _VS_ORACLE, stat=stat)
 
 
 def fig_5_8(preset: Source, out: str | os.PathLike, stat: str = "mean") -> str:
     """CoHAC vs the oracle, Ant Reacher: success and length."""
-    return _success_length(preset, out, "5.8", "Figure 5.8: CoHAC vs perfect context detector", _VS_ORACLE,
-                           stat=stat)
+    return _success_length(preset, out, "5.8", "Figure 5.8: CoHAC vs perfect context detector", _VS_ORACLE, stat=stat)
 
 
 def fig_5_7(preset: Source, out: str | os.PathLike, run: int = 0) -> str:
@@ -872,8 +939,7 @@ def fig_5_11(preset: Source, out: str | os.PathLike, run: int = 0, stat: str = "
             axes[2].set_ylim(0, max(mm, axes[2].get_ylim()[1]) + 0.5)
             axes[2].legend(loc="lower right", fontsize="small")
         _panel(axes[2], "c", "Live modules")
-    return _save(fig, out, f"Figure 5.11: unknown number of modes: {_env_title(cfg, _n_modes(cfg, res))}",
-                 pick.missing)
+    return _save(fig, out, f"Figure 5.11: unknown number of modes: {_env_title(cfg, _n_modes(cfg, res))}", pick.missing)
 
 
 _LINEAR = ("cohac_linear", ("linear", "cohac"))
@@ -910,8 +976,11 @@ def fig_5_12(preset: Source, out: str | os.PathLike, run: int = 0) -> str:
     if mlp is not None:
         res = mlp[1].runs["cohac_mlp"]
         info = mode_trace(axes[1], res, run=run, n_modes=_n_modes(res["config"], res), title=False)
-        _panel(axes[1], "b", f"MLP detector, run {run}: {_env_title(res['config'])} "
-               f"(accuracy {100 * info['accuracy']:.1f}%)")
+        _panel(
+            axes[1],
+            "b",
+            f"MLP detector, run {run}: {_env_title(res['config'])} (accuracy {100 * info['accuracy']:.1f}%)",
+        )
     else:
         _finish(axes[1], [])
         _panel(axes[1], "b", "MLP detector trace")
@@ -938,23 +1007,30 @@ def fig_5_13(preset: Source, out: str | os.PathLike, run: int = 0, stat: str = "
         _finish(axes[2], [])
         _panel(axes[2], "c", "Persistent-buffer detector trace")
     cfg = pick.any_config()
-    return _save(fig, out, f"Figure 5.13: persistent-buffer detector: {_env_title(cfg, _n_modes(cfg, res))}",
-                 pick.missing)
+    return _save(
+        fig, out, f"Figure 5.13: persistent-buffer detector: {_env_title(cfg, _n_modes(cfg, res))}", pick.missing
+    )
 
 
 def fig_5_14(preset: Source, out: str | os.PathLike, stat: str = "mean") -> str:
     """One actor-critic per mode (the oracle) vs one actor-critic with a one-hot mode input; both see the
     true mode."""
     names = {"oracle": "One actor-critic per mode", "onehot": "One actor-critic, one-hot mode input"}
-    return _success_length(preset, out, "5.14", "Figure 5.14: per-mode vs one-hot actor-critics",
-                           [("oracle", ()), ("onehot", ())], names=names, stat=stat)
+    return _success_length(
+        preset,
+        out,
+        "5.14",
+        "Figure 5.14: per-mode vs one-hot actor-critics",
+        [("oracle", ()), ("onehot", ())],
+        names=names,
+        stat=stat,
+    )
 
 
 def fig_generic(preset: Source, out: str | os.PathLike, stat: str = "mean") -> str:
     """Test success and episode length of every agent the preset holds."""
     found = discover(preset)
-    return _success_length(found, out, "generic", "Test success and length",
-                           [(k, ()) for k in found], stat=stat)
+    return _success_length(found, out, "generic", "Test success and length", [(k, ()) for k in found], stat=stat)
 
 
 FIGURES: dict[str, Callable[..., str]] = {
@@ -978,7 +1054,7 @@ def _figure_key(fid: Any) -> str | None:
     s = str(fid).strip().lower()
     for p in ("figure", "fig"):
         if s.startswith(p):
-            s = s[len(p):]
+            s = s[len(p) :]
     s = s.strip("_-. ").replace("_", ".").replace("-", ".")
     return s if s in FIGURES else None
 
@@ -1016,8 +1092,11 @@ def _preset_figures(preset_dir: str) -> list[str]:
     return keys
 
 
-def draw_all(preset_dir: str | os.PathLike, out_dir: str | os.PathLike | None = None,
-             figure_id: str | Sequence[str] | None = None) -> list[str]:
+def draw_all(
+    preset_dir: str | os.PathLike,
+    out_dir: str | os.PathLike | None = None,
+    figure_id: str | Sequence[str] | None = None,
+) -> list[str]:
     """Draw the figure(s) of a preset directory into `out_dir` (default: the preset directory) and return
     the paths written (`fig_5_3.png`, ...).
 

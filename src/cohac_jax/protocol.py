@@ -231,8 +231,10 @@ def check_finite(m: dict, chunk: Chunk, seeds: tuple[int, ...]) -> None:
         else:  # leaves (modes, episodes, runs, ...)
             where = f"test phase {chunk.n} (mode {int(bad[0])}, episode {int(bad[1])})"
             run = int(bad[2])
-        raise DivergenceError(f"{name} is not finite ({v[tuple(bad)]}) in run {run} (seed {seeds[run]}), {where}; "
-                              "the results and checkpoint written before this chunk are intact")
+        raise DivergenceError(
+            f"{name} is not finite ({v[tuple(bad)]}) in run {run} (seed {seeds[run]}), {where}; "
+            "the results and checkpoint written before this chunk are intact"
+        )
 
 
 class RunDirError(RuntimeError):

@@ -110,16 +110,18 @@ def test_rows(m: dict, seeds: tuple[int, ...], phase: int, after: int, chunk: in
     n_modes, _, runs = m["success"].shape
     success = m["success"].mean(axis=1)  # (n_modes, runs)
     length = m["length"].mean(axis=1)
-    return pd.DataFrame({
-        "chunk": chunk,
-        "seed": np.tile(np.asarray(seeds), n_modes),
-        "run": np.tile(np.arange(runs), n_modes),
-        "phase": phase,
-        "after_episodes": after,
-        "mode": np.repeat(np.arange(n_modes), runs),
-        "success": success.reshape(-1),
-        "mean_length": length.reshape(-1),
-    })
+    return pd.DataFrame(
+        {
+            "chunk": chunk,
+            "seed": np.tile(np.asarray(seeds), n_modes),
+            "run": np.tile(np.arange(runs), n_modes),
+            "phase": phase,
+            "after_episodes": after,
+            "mode": np.repeat(np.arange(n_modes), runs),
+            "success": success.reshape(-1),
+            "mean_length": length.reshape(-1),
+        }
+    )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -172,8 +174,9 @@ def success_curve(tests: pd.DataFrame) -> pd.DataFrame:
     x = per_run.to_numpy().T  # runs x phases
     mean, half = M.t_interval(x, axis=0)
     iqm, lo, hi = M.iqm_bootstrap(x, axis=0)
-    return pd.DataFrame({"after_episodes": per_run.index, "mean": mean, "ci": half, "iqm": iqm,
-                         "iqm_low": lo, "iqm_high": hi})
+    return pd.DataFrame(
+        {"after_episodes": per_run.index, "mean": mean, "ci": half, "iqm": iqm, "iqm_low": lo, "iqm_high": hi}
+    )
 
 
 def summarize(store: ResultsStore, n_modes: int) -> dict:
@@ -185,8 +188,12 @@ def summarize(store: ResultsStore, n_modes: int) -> dict:
         overall = last.groupby("run")["success"].mean().to_numpy()
         mean, half = M.t_interval(overall)
         out["final_after_episodes"] = int(last["after_episodes"].iloc[0])
-        out["final_success"] = {"mean": float(mean), "ci95": float(half), "iqm": float(M.iqm(overall)),
-                                "per_seed": [round(float(v), 4) for v in overall]}
+        out["final_success"] = {
+            "mean": float(mean),
+            "ci95": float(half),
+            "iqm": float(M.iqm(overall)),
+            "per_seed": [round(float(v), 4) for v in overall],
+        }
         per_mode = {}
         for m, g in last.groupby("mode"):
             mm, hh = M.t_interval(g["success"].to_numpy())

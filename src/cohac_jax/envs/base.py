@@ -85,11 +85,15 @@ class Env(abc.ABC):
         """Checks of the settings a user may change on an env dataclass (thresholds, budget)."""
         if not isinstance(self.max_actions, int) or isinstance(self.max_actions, bool) or self.max_actions <= 0:
             raise ValueError(f"env '{self.name}': max_actions must be a positive int, got {self.max_actions!r}")
-        for field, thr, dim in (("end_goal_thresholds", self.end_goal_thresholds, self.end_goal_space.dim),
-                                ("subgoal_thresholds", self.subgoal_thresholds, self.subgoal_space.dim)):
+        for field, thr, dim in (
+            ("end_goal_thresholds", self.end_goal_thresholds, self.end_goal_space.dim),
+            ("subgoal_thresholds", self.subgoal_thresholds, self.subgoal_space.dim),
+        ):
             if len(thr) != dim or not all(isinstance(t, (int, float)) and t > 0 for t in thr):
-                raise ValueError(f"env '{self.name}': {field} = {thr!r} is invalid: allowed {dim} positive numbers "
-                                 "(one per goal dimension)")
+                raise ValueError(
+                    f"env '{self.name}': {field} = {thr!r} is invalid: allowed {dim} positive numbers "
+                    "(one per goal dimension)"
+                )
 
     # --- dimensions -----------------------------------------------------------------------
     @property

@@ -14,3 +14,53 @@ def test_train_evaluate_load(tmp_path):
     back = cohac_jax.load(str(tmp_path))
     assert back.config["hac"]["gamma"] == 0.95 and back.state is None
     assert back.tests.drop(columns="chunk").equals(res.tests.drop(columns="chunk").reset_index(drop=True))
+
+
+def test_population_equals_each_setting_alone():
+    """4 settings of traced hyper-parameters as one program give each setting's metrics run alone."""
+    import numpy as np
+
+    cfg = cohac_jax.presets.get("quick-smoke").runs[0][1].replace(seeds=(0, 1))  # cohac
+    population = [
+        {"detector.phi": 0.05, "hac.noise": 0.3},
+        {"detector.sigma": 0.2, "detector.alpha": 0.1, "hac.actor_lr": 3e-3},
+        {"detector.lr": 1e-2, "detector.delta": 0.1, "hac.critic_lr": 1e-4, "hac.gamma": 0.9},
+        {"hac.subgoal_test_prob": 0.9, "hac.random_action_prob": 0.6, "detector.window_alpha": 0.5},
+    ]
+    pop = cohac_jax.train(cfg, population=population)
+    # another population of the same shapes reuses the compiled programs
+    from cohac_jax import protocol
+
+    compiled = (protocol.train_chunk._cache_size(), protocol.test_phase._cache_size())
+    other = [{"detector.phi": 0.3 + 0.1 * k, "hac.tau": 0.01} for k in range(4)]
+    cohac_jax.train(cfg, population=other)
+    assert (protocol.train_chunk._cache_size(), protocol.test_phase._cache_size()) == compiled
+    assert pop.train["setting"].nunique() == 4 and pop.train["run"].nunique() == 8
+    parts = pop.settings()
+    cols = ["episode", "seed", "length", "success", "critic_loss_0", "steps_module_0", "steps_module_1"]
+    for k, setting in enumerate(population):
+        for name, v in setting.items():  # the split config carries the setting's values
+            section, field = name.split(".")
+            assert getattr(getattr(parts[k].config, section), field) == v
+        alone = cohac_jax.train(parts[k].config)
+        assert parts[k].config.population == () and alone.config == parts[k].config
+        a, p = alone.train[cols].reset_index(drop=True), parts[k].train[cols].reset_index(drop=True)
+        np.testing.assert_allclose(p.to_numpy(float), a.to_numpy(float), rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(parts[k].tests["success"], alone.tests["success"].to_numpy(), atol=1e-6)
+        if len(alone.windows):
+            assert (parts[k].windows["active"].to_numpy() == alone.windows["active"].to_numpy()).all()
+    # the settings really differ: not every setting gives the same training
+    losses = [p.train["critic_loss_0"].to_numpy() for p in parts]
+    assert any(not np.allclose(losses[0], x) for x in losses[1:])
+
+
+def test_population_rejects_bad_settings():
+    import pytest
+
+    cfg = cohac_jax.presets.get("quick-smoke").runs[0][1]
+    with pytest.raises(cohac_jax.ConfigError, match="shape-changing"):
+        cfg.replace(population=({"detector.window": 10},))
+    with pytest.raises(cohac_jax.ConfigError, match="phi"):
+        cfg.replace(population=({"detector.phi": 2.0},))
+    with pytest.raises(cohac_jax.ConfigError, match="population"):
+        cfg.replace(population=(0.3,))

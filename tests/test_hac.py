@@ -144,7 +144,7 @@ def test_critic_values_and_targets_stay_in_minus_h_to_zero():
     from cohac_jax.ddpg import Transition
 
     batch = Transition(x, a, jnp.full((256,), -1.0), x, g, jnp.zeros((256,)))
-    y = np.asarray(nets.td_target(ac.replace(critic=big), batch))
+    y = np.asarray(nets.td_target(ac.replace(critic=big), batch, jnp.float32(cfg.gamma)))
     assert y.min() >= -5.0 and y.max() <= 0.0
 
 

@@ -169,3 +169,33 @@ def test_experiment_config_validation():
     with pytest.raises(ConfigError, match="seeds"):
         tiny().replace(seeds=())
     np.testing.assert_array_equal(protocol.training_modes(tiny()).shape, (2, 10))
+
+
+def _phase(cfg, parallel):
+    agent = protocol.build_agent(cfg)
+    state = protocol.init_state(agent, cfg)
+    modes = protocol.training_modes(cfg)
+    state, _ = protocol.run_chunk(agent, cfg, state, protocol.Chunk("train", 0, 4), modes)
+    m = protocol.test_phase(agent, cfg.env.modes, 2, 5, parallel, state, protocol.test_keys(cfg, 0))
+    return {k: np.asarray(v) for k, v in m.items()}
+
+
+def test_parallel_test_episodes_equal_sequential_ones_without_a_detector():
+    """A mode's test episodes are independent for a detector-free agent: side by side == one after another."""
+    cfg = tiny("hac").replace(env=EnvConfig(modes="torque_sign", max_actions=60, switch_every=3))
+    par, seq = _phase(cfg, True), _phase(cfg, False)
+    assert par["success"].shape == (2, 5, 2)
+    np.testing.assert_array_equal(par["length"], seq["length"])
+    np.testing.assert_array_equal(par["success"], seq["success"])
+
+
+def test_parallel_test_episodes_with_a_detector_share_the_lead_episode():
+    """With a detector the first episode of each mode runs alone and equals the sequential one; the rest
+    start from the detector state it leaves."""
+    cfg = tiny("cohac")
+    par, seq = _phase(cfg, True), _phase(cfg, False)
+    np.testing.assert_array_equal(par["length"][0, 0], seq["length"][0, 0])
+    np.testing.assert_array_equal(par["usage"][0, 0], seq["usage"][0, 0])
+    assert par["usage"].shape == seq["usage"].shape == (2, 5, 2, 2)
+    # every test step acted with some module
+    np.testing.assert_array_equal(par["usage"].sum(-1), par["length"])

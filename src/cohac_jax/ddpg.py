@@ -2,6 +2,9 @@
 
 Parameters of a level carry a leading *module* axis (1 for a plain level, one per detector module
 for CoHAC's moduled level) and critics a second leading axis of 1 or 2 (clipped double Q).
+
+The numeric hyper-parameters (learning rates, gamma, tau) are not part of the static `LevelNets`: they are
+a `DdpgHyper` of traced scalars, so a batch of runs can train with different values in one program.
 """
 
 from __future__ import annotations
@@ -27,6 +30,30 @@ class Transition:
 
 
 @struct.dataclass
+class DdpgHyper:
+    """One run's numeric DDPG hyper-parameters (float32 scalars; batched over runs like the rest of the state)."""
+
+    actor_lr: jax.Array
+    critic_lr: jax.Array
+    gamma: jax.Array
+    tau: jax.Array
+
+    @classmethod
+    def of(cls, actor_lr: float, critic_lr: float, gamma: float, tau: float) -> DdpgHyper:
+        f = lambda x: jnp.asarray(x, jnp.float32)
+        return cls(f(actor_lr), f(critic_lr), f(gamma), f(tau))
+
+
+# Adam's direction without its step size: the step size is multiplied in from the traced hyper-parameters
+# (optax.adam(lr) is exactly chain(scale_by_adam(), scale(-lr)))
+ADAM = optax.scale_by_adam()
+
+
+def sgd_step(params, direction, lr: jax.Array):
+    return jax.tree_util.tree_map(lambda p, u: p - lr * u, params, direction)
+
+
+@struct.dataclass
 class ActorCritic:
     """One module's actor-critic: params and optimiser states (targets are None when off)."""
 
@@ -49,12 +76,8 @@ class LevelNets:
     offset: tuple[float, ...]
     hidden: tuple[int, ...]
     q_bound: float | None  # H for HAC levels: Q and targets live in [-H, 0]
-    gamma: float
-    actor_lr: float
-    critic_lr: float
     n_critics: int = 1
     target_networks: bool = False
-    tau: float = 0.05
 
     @property
     def actor(self) -> Actor:
@@ -63,14 +86,6 @@ class LevelNets:
     @property
     def critic(self) -> Critic:
         return Critic(self.hidden, self.q_bound)
-
-    @property
-    def actor_tx(self) -> optax.GradientTransformation:
-        return optax.adam(self.actor_lr)
-
-    @property
-    def critic_tx(self) -> optax.GradientTransformation:
-        return optax.adam(self.critic_lr)
 
     # --- forward passes ---------------------------------------------------------------------
     def act(self, actor_params: dict, obs: jax.Array, goal: jax.Array) -> jax.Array:
@@ -89,15 +104,15 @@ class LevelNets:
         actor = self.actor.init(ka, o, g, hr, off)
         critic = jax.vmap(lambda k: self.critic.init(k, o, a, g))(jax.random.split(kc, self.n_critics))
         targets = (actor, critic) if self.target_networks else (None, None)
-        return ActorCritic(actor, critic, self.actor_tx.init(actor), self.critic_tx.init(critic), *targets)
+        return ActorCritic(actor, critic, ADAM.init(actor), ADAM.init(critic), *targets)
 
     # --- losses -----------------------------------------------------------------------------
-    def td_target(self, ac: ActorCritic, batch: Transition) -> jax.Array:
+    def td_target(self, ac: ActorCritic, batch: Transition, gamma: jax.Array) -> jax.Array:
         actor = ac.target_actor if self.target_networks else ac.actor
         critic = ac.target_critic if self.target_networks else ac.critic
         next_a = self.act(actor, batch.next_obs, batch.goal)
         next_q = jnp.min(self.q(critic, batch.next_obs, next_a, batch.goal), axis=0)
-        y = batch.reward + self.gamma * (1.0 - batch.terminal) * next_q
+        y = batch.reward + gamma * (1.0 - batch.terminal) * next_q
         if self.q_bound is not None:
             y = jnp.clip(y, -self.q_bound, 0.0)
         return jax.lax.stop_gradient(y)
@@ -111,18 +126,18 @@ class LevelNets:
         return -jnp.mean(self.q(critic, batch.obs, a, batch.goal)[0])
 
     # --- one minibatch update: critic, then actor (as in HAC) --------------------------------
-    def update(self, ac: ActorCritic, batch: Transition) -> tuple[ActorCritic, dict]:
-        y = self.td_target(ac, batch)
+    def update(self, ac: ActorCritic, batch: Transition, hp: DdpgHyper) -> tuple[ActorCritic, dict]:
+        y = self.td_target(ac, batch, hp.gamma)
         c_loss, c_grad = jax.value_and_grad(self.critic_loss)(ac.critic, batch, y)
-        c_upd, critic_opt = self.critic_tx.update(c_grad, ac.critic_opt, ac.critic)
-        critic = optax.apply_updates(ac.critic, c_upd)
+        c_dir, critic_opt = ADAM.update(c_grad, ac.critic_opt, ac.critic)
+        critic = sgd_step(ac.critic, c_dir, hp.critic_lr)
         a_loss, a_grad = jax.value_and_grad(self.actor_loss)(ac.actor, critic, batch)
-        a_upd, actor_opt = self.actor_tx.update(a_grad, ac.actor_opt, ac.actor)
-        actor = optax.apply_updates(ac.actor, a_upd)
+        a_dir, actor_opt = ADAM.update(a_grad, ac.actor_opt, ac.actor)
+        actor = sgd_step(ac.actor, a_dir, hp.actor_lr)
         new = ac.replace(actor=actor, critic=critic, actor_opt=actor_opt, critic_opt=critic_opt)
         if self.target_networks:
             new = new.replace(
-                target_actor=optax.incremental_update(actor, ac.target_actor, self.tau),
-                target_critic=optax.incremental_update(critic, ac.target_critic, self.tau),
+                target_actor=optax.incremental_update(actor, ac.target_actor, hp.tau),
+                target_critic=optax.incremental_update(critic, ac.target_critic, hp.tau),
             )
         return new, {"critic_loss": c_loss, "actor_loss": a_loss, "q_mean": jnp.mean(y)}

@@ -137,6 +137,26 @@ class DetectorConfig(_Base):
 # ----------------------------------------------------------------------------------------------
 # State
 # ----------------------------------------------------------------------------------------------
+# DetectorConfig fields that are traced per run (a population varies them without recompiling)
+HYPER_FIELDS = ("lr", "alpha", "window_alpha", "phi", "sigma", "delta")
+
+
+@struct.dataclass
+class DetectorHyper:
+    """One run's numeric detector hyper-parameters: float32 scalars in the state, not static config."""
+
+    lr: Array
+    alpha: Array
+    window_alpha: Array
+    phi: Array
+    sigma: Array
+    delta: Array
+
+    @classmethod
+    def of(cls, cfg: DetectorConfig) -> DetectorHyper:
+        return cls(*(jnp.asarray(getattr(cfg, f), jnp.float32) for f in HYPER_FIELDS))
+
+
 @struct.dataclass
 class Window:
     """The last n transitions (rows [0, count) are filled)."""
@@ -164,6 +184,7 @@ class DetectorState:
     last_window_losses: Array  # float32 (max_modules,): every slot's mean window loss (a candidate's after training)
     last_window_n_live: Array  # int32
     last_window_spawned: Array  # bool: a candidate went live
+    hp: DetectorHyper = None  # type: ignore[assignment]  # set by `Detector.init`
 
 
 def _slot(tree: PyTree, i: Array) -> PyTree:
@@ -218,7 +239,11 @@ class Detector:
 
     @property
     def tx(self) -> optax.GradientTransformation:
-        return optax.adam(self.cfg.lr)
+        """Adam's direction; the step size is the traced `hp.lr` (optax.adam(lr) = scale_by_adam, scale(-lr))."""
+        return optax.scale_by_adam()
+
+    def hyper(self, hp: DetectorHyper | None) -> DetectorHyper:
+        return DetectorHyper.of(self.cfg) if hp is None else hp
 
     @property
     def n_minibatches(self) -> int:
@@ -230,34 +255,36 @@ class Detector:
         """One module's predicted next state (any leading batch shape)."""
         return obs + self.net.apply(params, jnp.concatenate([obs, action], axis=-1))
 
-    def huber(self, err: Array) -> Array:
+    def huber(self, err: Array, hp: DetectorHyper | None = None) -> Array:
         """Eq 4.2 on the Euclidean norm of the last axis of `err` (safe gradient at 0)."""
-        d = self.cfg.delta
+        d = self.hyper(hp).delta
         sq = jnp.sum(jnp.square(err), axis=-1)
         big = sq > d * d
         norm = jnp.sqrt(jnp.where(big, sq, d * d))
         return jnp.where(big, d * (norm - 0.5 * d), 0.5 * sq)
 
-    def loss(self, params: PyTree, obs: Array, action: Array, next_obs: Array) -> Array:
+    def loss(self, params: PyTree, obs: Array, action: Array, next_obs: Array, hp: DetectorHyper | None = None):
         """One module's Huber loss per transition."""
-        return self.huber(next_obs - self.predict(params, obs, action))
+        return self.huber(next_obs - self.predict(params, obs, action), hp)
 
-    def module_losses(self, params: PyTree, obs: Array, action: Array, next_obs: Array) -> Array:
+    def module_losses(
+        self, params: PyTree, obs: Array, action: Array, next_obs: Array, hp: DetectorHyper | None = None
+    ) -> Array:
         """Every slot's loss: shape (max_modules, *batch)."""
-        return jax.vmap(lambda p: self.loss(p, obs, action, next_obs))(params)
+        return jax.vmap(lambda p: self.loss(p, obs, action, next_obs, hp))(params)
 
-    def scores(self, losses: Array, mask: Array) -> Array:
+    def scores(self, losses: Array, mask: Array, hp: DetectorHyper | None = None) -> Array:
         """Eq 4.3 over the slots in `mask`: losses normalised to unit mean over them, then
         softmax(-L / (2 sigma^2)); 0 outside the mask."""
         m = mask.astype(losses.dtype)
         mean = jnp.sum(jnp.where(mask, losses, 0.0)) / jnp.maximum(jnp.sum(m), 1.0)
         normed = losses / jnp.maximum(mean, jnp.finfo(losses.dtype).tiny)
-        logits = jnp.where(mask, -normed / (2.0 * self.cfg.sigma**2), -jnp.inf)
+        logits = jnp.where(mask, -normed / (2.0 * self.hyper(hp).sigma ** 2), -jnp.inf)
         return jax.nn.softmax(logits)
 
-    def _switch(self, lam: Array, mask: Array, active: Array) -> Array:
+    def _switch(self, lam: Array, mask: Array, active: Array, phi: Array) -> Array:
         j = jnp.argmax(jnp.where(mask, lam, -jnp.inf)).astype(jnp.int32)
-        return jnp.where(lam[j] > lam[active] + self.cfg.phi, j, active)
+        return jnp.where(lam[j] > lam[active] + phi, j, active)
 
     # --- init ---------------------------------------------------------------------------------------
     def init(self, key: Array) -> DetectorState:
@@ -292,6 +319,7 @@ class Detector:
             last_window_losses=jnp.zeros((M,), jnp.float32),
             last_window_n_live=jnp.ones((), jnp.int32),
             last_window_spawned=jnp.zeros((), bool),
+            hp=DetectorHyper.of(cfg),
         )
 
     # --- per step (Alg 4.1 lines 6-16) --------------------------------------------------------------
@@ -300,14 +328,16 @@ class Detector:
     ) -> DetectorState:
         """Score one transition, maybe switch, and append it to the window (if `record` and the window has
         room: call `maybe_update` after every `observe`). `valid` False: nothing changes. Never learns."""
-        cfg = self.cfg
-        losses = self.module_losses(state.params, obs, action, next_obs)
-        score = self.scores(losses, state.live)
-        lam = jnp.where(state.live, state.lam + cfg.alpha * (score - state.lam), 0.0)
+        cfg, hp = self.cfg, state.hp
+        losses = self.module_losses(state.params, obs, action, next_obs, hp)
+        score = self.scores(losses, state.live, hp)
+        lam = jnp.where(state.live, state.lam + hp.alpha * (score - state.lam), 0.0)
         lam = lam / jnp.sum(lam)  # a no-op up to rounding: keeps float32 drift from accumulating
-        active = self._switch(lam, state.live, state.active)
+        active = self._switch(lam, state.live, state.active, hp.phi)
 
         valid = jnp.asarray(valid, bool)
+        if record is False:  # static: the window is not touched at all, so it never joins a batched carry
+            return state.replace(lam=jnp.where(valid, lam, state.lam), active=jnp.where(valid, active, state.active))
         w = state.window
         write = valid & jnp.asarray(record, bool) & (w.count < cfg.window)
         pos = jnp.where(write, w.count, cfg.window)  # out of bounds: dropped
@@ -326,7 +356,7 @@ class Detector:
 
     # --- TrainModule (Alg 4.2) ----------------------------------------------------------------------
     def _train(
-        self, params: PyTree, opt: optax.OptState, sample, key: Array, n_rows: Array
+        self, params: PyTree, opt: optax.OptState, sample, key: Array, n_rows: Array, hp: DetectorHyper
     ) -> tuple[PyTree, optax.OptState]:
         """TrainModule: 2 * n_rows / batch_size Adam steps (at least 1; `n_minibatches` for a full window) on the
         mean Huber loss of minibatches drawn by `sample(key)`. A scan of static length with the extra steps of a
@@ -334,13 +364,14 @@ class Detector:
         n_steps = jnp.maximum(1, 2 * n_rows // self.cfg.batch_size)
 
         def batch_loss(p, batch):
-            return jnp.mean(self.loss(p, *batch))
+            return jnp.mean(self.loss(p, *batch, hp))
 
         def step(carry, x):
             (p, o), (i, k) = carry, x
             grad = jax.grad(batch_loss)(p, sample(k))
-            upd, o_new = self.tx.update(grad, o, p)
-            return _select(i < n_steps, (optax.apply_updates(p, upd), o_new), (p, o)), None
+            direction, o_new = self.tx.update(grad, o, p)
+            p_new = jax.tree_util.tree_map(lambda a, u: a - hp.lr * u, p, direction)
+            return _select(i < n_steps, (p_new, o_new), (p, o)), None
 
         xs = (jnp.arange(self.n_minibatches), jax.random.split(key, self.n_minibatches))
         (params, opt), _ = jax.lax.scan(step, (params, opt), xs)
@@ -365,7 +396,7 @@ class Detector:
         return jax.lax.cond(self.window_full(state), self._update, lambda s, k: s, state, key)
 
     def _update(self, state: DetectorState, key: Array) -> DetectorState:
-        cfg, M = self.cfg, self.cfg.max_modules
+        cfg, M, hp = self.cfg, self.cfg.max_modules, state.hp
         k_cand, k_active = jax.random.split(key)
         w = state.window
         rows = jnp.arange(cfg.window) < w.count
@@ -380,19 +411,19 @@ class Detector:
         o0 = self.tx.init(p0)
         pc, oc = jax.lax.cond(
             spawn,
-            lambda: self._train(p0, o0, sample_window, k_cand, w.count),
+            lambda: self._train(p0, o0, sample_window, k_cand, w.count, hp),
             lambda: (_slot(state.params, cand), _slot(state.opt_state, cand)),
         )
         params = _set_slot(state.params, cand, pc)
         opt_state = _set_slot(state.opt_state, cand, oc)
 
         # 2. live modules and candidate scored on the window's mean losses; switch rule (lines 18-26)
-        losses = self.module_losses(params, w.obs, w.action, w.next_obs)  # (M, n)
+        losses = self.module_losses(params, w.obs, w.action, w.next_obs, hp)  # (M, n)
         mean_loss = jnp.sum(jnp.where(rows, losses, 0.0), axis=1) / jnp.maximum(w.count, 1)
         part = state.live | is_cand
-        score = self.scores(mean_loss, part)
-        lam = jnp.where(part, state.lam + cfg.window_alpha * (score - state.lam), 0.0)
-        active = self._switch(lam, part, state.active)
+        score = self.scores(mean_loss, part, hp)
+        lam = jnp.where(part, state.lam + hp.window_alpha * (score - state.lam), 0.0)
+        active = self._switch(lam, part, state.active, hp.phi)
 
         # 3. the candidate goes live if it became active, else back to its initial values (lines 27-31)
         adopted = spawn & (active == cand)
@@ -414,7 +445,7 @@ class Detector:
                 return b["obs"], b["action"], b["next_obs"]
         else:
             sample = sample_window
-        pa, oa = self._train(_slot(params, active), _slot(opt_state, active), sample, k_active, w.count)
+        pa, oa = self._train(_slot(params, active), _slot(opt_state, active), sample, k_active, w.count, hp)
 
         return state.replace(
             params=_set_slot(params, active, pa),

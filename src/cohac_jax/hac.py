@@ -29,7 +29,7 @@ from flax import struct
 
 from cohac_jax import replay
 from cohac_jax.config import HacConfig, TrainConfig
-from cohac_jax.ddpg import ActorCritic, LevelNets, Transition
+from cohac_jax.ddpg import ActorCritic, DdpgHyper, LevelNets, Transition
 from cohac_jax.envs import Env, make_env, mode_params, within
 
 Array = jax.Array
@@ -112,12 +112,8 @@ def build(
             offset=tuple(float(x) for x in box.center),
             hidden=cfg.hidden,
             q_bound=None if dense_flat else float(H),
-            gamma=cfg.gamma,
-            actor_lr=cfg.actor_lr,
-            critic_lr=cfg.critic_lr,
             n_critics=2 if cfg.double_q else 1,
             target_networks=cfg.target_networks,
-            tau=cfg.tau,
         )
         thresholds = env.end_goal_thresholds if top else env.subgoal_thresholds
         # a training call of level i makes at most H attempts, and is called at most H^(L-1-i) times
@@ -142,12 +138,38 @@ def build(
 # ----------------------------------------------------------------------------------------------
 # State
 # ----------------------------------------------------------------------------------------------
+# HacConfig fields that are traced per run (a population varies them without recompiling)
+HYPER_FIELDS = ("actor_lr", "critic_lr", "gamma", "tau", "noise", "random_action_prob", "subgoal_test_prob")
+
+
+@struct.dataclass
+class HacHyper:
+    """One run's numeric HAC hyper-parameters: float32 scalars in the state, not static config."""
+
+    ddpg: DdpgHyper
+    noise: Array
+    random_action_prob: Array
+    subgoal_test_prob: Array
+
+    @classmethod
+    def of(cls, cfg: HacConfig) -> HacHyper:
+        f = lambda x: jnp.asarray(x, jnp.float32)
+        return cls(
+            DdpgHyper.of(cfg.actor_lr, cfg.critic_lr, cfg.gamma, cfg.tau),
+            f(cfg.noise),
+            f(cfg.random_action_prob),
+            f(cfg.subgoal_test_prob),
+        )
+
+
 @struct.dataclass
 class AgentState:
-    """Every run's learnable state: per level a module-stacked ActorCritic and replay rings."""
+    """Every run's learnable state: per level a module-stacked ActorCritic and replay rings, and the run's
+    numeric hyper-parameters."""
 
     levels: tuple[ActorCritic, ...]
     buffers: tuple[replay.Buffer, ...]
+    hp: HacHyper
 
 
 @struct.dataclass
@@ -209,7 +231,7 @@ def init_agent(hac: Hac, key: Array) -> AgentState:
             terminal=jnp.zeros(()),
         )
         buffers.append(replay.init(example, hac.capacity(i), lv.n_modules))
-    return AgentState(tuple(levels), tuple(buffers))
+    return AgentState(tuple(levels), tuple(buffers), HacHyper.of(hac.cfg))
 
 
 def init_train_state(hac: Hac, key: Array) -> TrainState:
@@ -274,15 +296,15 @@ def _module_params(tree: PyTree, m: Array | int) -> PyTree:
     return jax.tree_util.tree_map(lambda x: x[m], tree)
 
 
-def _explore(hac: Hac, i: int, key: Array, greedy_action: Array) -> Array:
+def _explore(hac: Hac, hp: HacHyper, i: int, key: Array, greedy_action: Array) -> Array:
     """HAC's exploration: a uniform random action w.p. eps, else Gaussian noise scaled to half-ranges."""
-    lv, cfg = hac.levels[i], hac.cfg
+    lv = hac.levels[i]
     lo, hi = jnp.asarray(lv.lo), jnp.asarray(lv.hi)
     k1, k2, k3 = jax.random.split(key, 3)
     uniform = jax.random.uniform(k1, lo.shape, jnp.float32, lo, hi)
-    noise = cfg.noise * (hi - lo) / 2.0 * jax.random.normal(k2, lo.shape)
+    noise = hp.noise * (hi - lo) / 2.0 * jax.random.normal(k2, lo.shape)
     noisy = jnp.clip(greedy_action + noise, lo, hi)
-    return jnp.where(jax.random.uniform(k3) < cfg.random_action_prob, uniform, noisy)
+    return jnp.where(jax.random.uniform(k3) < hp.random_action_prob, uniform, noisy)
 
 
 def step(hac: Hac, agent: AgentState, env_params: PyTree, module: Array, context: Array, core: Core, rows, train: bool):
@@ -291,7 +313,7 @@ def step(hac: Hac, agent: AgentState, env_params: PyTree, module: Array, context
 
     Returns the new (core, rows) and the primitive transition (obs, action, next_obs) for a detector.
     """
-    L, H, cfg, env = hac.L, hac.cfg.horizon, hac.cfg, hac.env
+    L, H, env = hac.L, hac.cfg.horizon, hac.env
     key, *keys = jax.random.split(core.key, 2 * L + 1)
     goals, actions, start_obs = list(core.goals), list(core.actions), list(core.start_obs)
     attempts, greedy, next_test = core.attempts, core.greedy, core.next_test
@@ -314,8 +336,8 @@ def step(hac: Hac, agent: AgentState, env_params: PyTree, module: Array, context
         g = goals[i] if lv.goal_input else goals[i][:0]
         a = lv.nets.act(_module_params(agent.levels[i].actor, module[i]), x, g)
         if train:
-            a = jnp.where(greedy[i], a, _explore(hac, i, keys[2 * i], a))
-            test_it = greedy[i] | (jax.random.uniform(keys[2 * i + 1]) < cfg.subgoal_test_prob)
+            a = jnp.where(greedy[i], a, _explore(hac, agent.hp, i, keys[2 * i], a))
+            test_it = greedy[i] | (jax.random.uniform(keys[2 * i + 1]) < agent.hp.subgoal_test_prob)
             next_test = next_test.at[i].set(jnp.where(core.need[i], test_it, next_test[i]))
         actions[i] = jnp.where(core.need[i], a, actions[i])
         start_obs[i] = jnp.where(core.need[i], x, start_obs[i])
@@ -449,7 +471,7 @@ def collect(
     n_mod = hac.levels[moduled_level].n_modules
     # only the networks enter the loop: a replay ring closed over by the while loop would be copied when it
     # is updated in place after the episode
-    agent = AgentState(agent.levels, ())
+    agent = AgentState(agent.levels, (), agent.hp)
     core = jax.vmap(lambda p, k: init_episode(hac, p, k, train))(env_params, key)
     rows = jax.vmap(lambda _: _empty_rows(hac))(jnp.arange(runs)) if train else tuple(() for _ in hac.levels)
     usage = jnp.zeros((runs, n_mod), jnp.int32)
@@ -589,7 +611,7 @@ def learn(hac: Hac, agent: AgentState, trains: tuple[Array, ...], key: Array) ->
             batch = jax.vmap(lambda kk, m, buf=buf: replay.sample(buf, kk, cfg.batch_size, m))(
                 mk, jnp.arange(lv.n_modules)
             )
-            upd, m = jax.vmap(lv.nets.update)(levels[i], batch)
+            upd, m = jax.vmap(lambda ac, b, lv=lv: lv.nets.update(ac, b, agent.hp.ddpg))(levels[i], batch)
             keep = ready[i]
             new.append(
                 jax.tree_util.tree_map(

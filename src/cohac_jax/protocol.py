@@ -19,6 +19,7 @@ Choices (SPEC left them open):
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import time
@@ -31,6 +32,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cohac_jax import detector as D
+from cohac_jax import hac as H
 from cohac_jax.agents import AGENTS, Agent, check_agent, make_agent
 from cohac_jax.config import ConfigError, EnvConfig, HacConfig, _Base, _fail, _int
 from cohac_jax.detector import DetectorConfig
@@ -46,6 +49,8 @@ class ProtocolConfig(_Base):
     test_every: int = 200  # K: training episodes between test phases
     test_episodes_per_mode: int = 200
     test_advances_schedule: bool = False  # do test episodes count towards the mode schedule?
+    # a mode's test episodes run side by side (see `test_phase`); False: one after another
+    test_parallel: bool = True
     chunk_episodes: int = 50  # training episodes per compiled call (host granularity only)
 
     def __post_init__(self) -> None:
@@ -53,13 +58,22 @@ class ProtocolConfig(_Base):
         _int(self, "test_every", 1)
         _int(self, "test_episodes_per_mode", 0)
         _int(self, "chunk_episodes", 1)
-        if not isinstance(self.test_advances_schedule, bool):
-            _fail("ProtocolConfig", "test_advances_schedule", self.test_advances_schedule, "True or False")
+        for name in ("test_advances_schedule", "test_parallel"):
+            if not isinstance(getattr(self, name), bool):
+                _fail("ProtocolConfig", name, getattr(self, name), "True or False")
+
+
+# Numeric fields a population may vary across its runs (traced per run, so they share one program)
+POPULATION_FIELDS = tuple(f"hac.{f}" for f in H.HYPER_FIELDS) + tuple(f"detector.{f}" for f in D.HYPER_FIELDS)
 
 
 @dataclass(frozen=True)
 class ExperimentConfig(_Base):
-    """One agent on one env under the protocol, for a list of seeds: everything a run needs."""
+    """One agent on one env under the protocol, for a list of seeds: everything a run needs.
+
+    `population`: settings of numeric hyper-parameters (each a dict from a `POPULATION_FIELDS` name such as
+    "detector.phi" to a value, the rest as in this config). Every setting runs with every seed, all as one
+    compiled program: runs = settings x seeds, setting-major. Empty: one setting, this config's values."""
 
     agent: str = "cohac"
     env: EnvConfig = field(default_factory=EnvConfig)
@@ -68,10 +82,13 @@ class ExperimentConfig(_Base):
     protocol: ProtocolConfig = field(default_factory=ProtocolConfig)
     seeds: tuple[int, ...] = (0, 1, 2, 3, 4)
     moduled_level: int = 0
+    population: tuple[dict[str, float], ...] = ()
 
     def __post_init__(self) -> None:
         if isinstance(self.seeds, list):
             object.__setattr__(self, "seeds", tuple(self.seeds))
+        if isinstance(self.population, list):
+            object.__setattr__(self, "population", tuple(self.population))
         for name, cls in (
             ("env", EnvConfig),
             ("hac", HacConfig),
@@ -91,10 +108,59 @@ class ExperimentConfig(_Base):
         if self.agent not in AGENTS:
             _fail("ExperimentConfig", "agent", self.agent, f"one of {list(AGENTS)}")
         check_agent(self.agent, self.hac.levels, self.moduled_level, self.env.n_modes, self.detector)
+        if not isinstance(self.population, tuple):
+            _fail("ExperimentConfig", "population", self.population, "a tuple of dicts")
+        for k, setting in enumerate(self.population):
+            if not isinstance(setting, dict):
+                _fail("ExperimentConfig", f"population[{k}]", setting, f"a dict over {list(POPULATION_FIELDS)}")
+            for name in setting:
+                if name not in POPULATION_FIELDS:
+                    _fail(
+                        "ExperimentConfig",
+                        f"population[{k}]",
+                        name,
+                        f"keys among {list(POPULATION_FIELDS)} (shape-changing fields need separate programs)",
+                    )
+            try:
+                self.setting_config(k)  # validates every value's range
+            except ConfigError as e:
+                raise ConfigError(f"ExperimentConfig.population[{k}]: {e}") from None
+
+    @property
+    def n_settings(self) -> int:
+        return max(1, len(self.population))
 
     @property
     def runs(self) -> int:
-        return len(self.seeds)
+        return self.n_settings * len(self.seeds)
+
+    @property
+    def run_seeds(self) -> tuple[int, ...]:
+        """The seed of every run (settings x seeds, setting-major)."""
+        return tuple(self.seeds) * self.n_settings
+
+    @property
+    def run_settings(self) -> tuple[int, ...]:
+        """The population setting of every run."""
+        return tuple(k for k in range(self.n_settings) for _ in self.seeds)
+
+    def setting_config(self, k: int) -> ExperimentConfig:
+        """This config with population setting k's values (and no population)."""
+        setting = self.population[k] if self.population else {}
+        hac = self.hac.replace(**{n[4:]: v for n, v in setting.items() if n.startswith("hac.")})
+        det = self.detector.replace(**{n[9:]: v for n, v in setting.items() if n.startswith("detector.")})
+        return dataclasses.replace(self, hac=hac, detector=det, population=())
+
+    def static_config(self) -> ExperimentConfig:
+        """The shape-determining part: traced fields set to their defaults and no seeds or population, so
+        configs that differ only in traced values share one compiled program."""
+        hac0, det0 = HacConfig(), DetectorConfig()
+        return dataclasses.replace(
+            self,
+            hac=self.hac.replace(**{f: getattr(hac0, f) for f in H.HYPER_FIELDS}),
+            detector=self.detector.replace(**{f: getattr(det0, f) for f in D.HYPER_FIELDS}),
+            population=(),
+        )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -134,7 +200,7 @@ def training_modes(cfg: ExperimentConfig) -> np.ndarray:
     )
     total = int(offsets[-1]) + 1
     out = []
-    for seed in cfg.seeds:
+    for seed in cfg.run_seeds:
         sched = np.asarray(mode_schedule(jax.random.PRNGKey(seed + 7919), total, e.switch_every, m, e.schedule))
         out.append(sched[offsets])
     return np.stack(out).astype(np.int32)
@@ -158,21 +224,37 @@ def train_chunk(agent: Agent, mode_set: str, state: TrainState, modes: jax.Array
     return jax.lax.scan(body, state, modes.T)
 
 
-@partial(jax.jit, static_argnums=(0, 1, 2, 3))
-def test_phase(agent: Agent, mode_set: str, n_modes: int, per_mode: int, state: TrainState, keys: jax.Array):
+@partial(jax.jit, static_argnums=(0, 1, 2, 3, 4))
+def test_phase(
+    agent: Agent, mode_set: str, n_modes: int, per_mode: int, parallel: bool, state: TrainState, keys: jax.Array
+):
     """One test phase: `per_mode` greedy episodes in each mode, for every run. `keys` (runs, 2).
 
+    `parallel`: the episodes of a mode run side by side (a vmap) instead of one after another. Without a
+    detector the episodes are independent, so this changes nothing but speed. With a detector, the mode's
+    first episode runs alone from the detector state of training (or of the previous mode), and the others
+    start from the detector state it ends with; sequentially, each episode starts from the previous one's.
+
     Returns metrics with leaves (n_modes, per_mode, runs, ...). The state is not changed."""
+    has_tracker = agent.detector is not None
 
     def one_mode(tracker, m):
         modes = jnp.full((keys.shape[0],), m, jnp.int32)
         params = _params(agent, mode_set, modes)
 
-        def one_episode(tr, j):
+        def episode(tr, j):
             ks = jax.vmap(lambda k: jax.random.fold_in(jax.random.fold_in(k, m), j))(keys)
             return test_episode(agent.hac, agent.wiring, state.agent, tr, params, ks, modes)
 
-        return jax.lax.scan(one_episode, tracker, jnp.arange(per_mode))
+        if not parallel:
+            return jax.lax.scan(episode, tracker, jnp.arange(per_mode))
+        first = 1 if has_tracker else 0
+        if first:
+            tracker, lead = episode(tracker, 0)
+        rest = jax.vmap(lambda j: episode(tracker, j)[1])(jnp.arange(first, per_mode))
+        if first:
+            rest = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b]), lead, rest)
+        return tracker, rest
 
     return jax.lax.scan(one_mode, state.tracker, jnp.arange(n_modes))[1]
 
@@ -181,27 +263,79 @@ def test_phase(agent: Agent, mode_set: str, n_modes: int, per_mode: int, state: 
 # The host loop
 # ----------------------------------------------------------------------------------------------
 def build_agent(cfg: ExperimentConfig) -> Agent:
-    env = make_env(cfg.env.name, cfg.env.max_actions)
-    return make_agent(cfg.agent, env, cfg.hac, cfg.detector, cfg.env.n_modes, cfg.moduled_level)
+    """The static agent (the compiled programs' key): built from `cfg.static_config()`, so the traced
+    hyper-parameters never reach it and changing them never recompiles."""
+    s = cfg.static_config()
+    env = make_env(s.env.name, s.env.max_actions)
+    return make_agent(s.agent, env, s.hac, s.detector, s.env.n_modes, s.moduled_level)
+
+
+def run_hypers(cfg: ExperimentConfig) -> tuple[H.HacHyper, D.DetectorHyper]:
+    """Every run's traced hyper-parameters, stacked over runs."""
+    stack = lambda *xs: jax.tree_util.tree_map(lambda *v: jnp.stack(v), *xs)
+    settings = [cfg.setting_config(k) for k in range(cfg.n_settings)]
+    hac = [H.HacHyper.of(settings[k].hac) for k in cfg.run_settings]
+    dets = [D.DetectorHyper.of(settings[k].detector) for k in cfg.run_settings]
+    return stack(*hac), stack(*dets)
 
 
 def init_state(agent: Agent, cfg: ExperimentConfig) -> TrainState:
+    """Every run's initial state: networks from its seed, hyper-parameters from its setting."""
+    hac_hp, det_hp = run_hypers(cfg)
+
+    def one(seed, hac_hp, det_hp):
+        state = agent.init(jax.random.PRNGKey(seed))
+        state = state.replace(agent=state.agent.replace(hp=hac_hp))
+        if state.tracker is not None:
+            state = state.replace(tracker=state.tracker.replace(hp=det_hp))
+        return state
+
     # jit: every leaf gets its own buffer (eager vmap can alias equal leaves, which donation rejects)
-    return jax.jit(jax.vmap(agent.init))(jax.vmap(jax.random.PRNGKey)(jnp.asarray(cfg.seeds)))
+    return jax.jit(jax.vmap(one))(jnp.asarray(cfg.run_seeds), hac_hp, det_hp)
+
+
+def runs_sharding(runs: int, devices: int | None = None) -> jax.sharding.NamedSharding | None:
+    """A 1-D mesh over the runs axis of every batched array: each device holds runs / d runs.
+
+    `devices`: how many local devices to use (None: all). Uses the largest d <= that number that divides
+    `runs` (runs are never padded); None when that is 1 (plain single-device arrays)."""
+    local = jax.local_devices()
+    n = len(local) if devices is None else devices
+    if not isinstance(n, int) or isinstance(n, bool) or not 1 <= n <= len(local):
+        raise ConfigError(f"devices = {devices!r} is invalid: allowed an int in [1, {len(local)}] (local devices)")
+    d = max(k for k in range(1, n + 1) if runs % k == 0)
+    if d == 1:
+        return None
+    mesh = jax.sharding.Mesh(np.asarray(local[:d]), ("runs",))
+    return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("runs"))
+
+
+def shard(tree: PyTree, sharding: jax.sharding.NamedSharding | None) -> PyTree:
+    """Place every leaf's leading (runs) axis on the mesh; no-op without one."""
+    return tree if sharding is None else jax.device_put(tree, sharding)
 
 
 def test_keys(cfg: ExperimentConfig, phase: int) -> jax.Array:
-    return jax.vmap(lambda s: jax.random.fold_in(jax.random.PRNGKey(s + 104729), phase))(jnp.asarray(cfg.seeds))
+    return jax.vmap(lambda s: jax.random.fold_in(jax.random.PRNGKey(s + 104729), phase))(jnp.asarray(cfg.run_seeds))
 
 
-def run_chunk(agent: Agent, cfg: ExperimentConfig, state: TrainState, chunk: Chunk, modes: np.ndarray):
-    """Run one chunk; returns (state, host-side numpy metrics)."""
+def run_chunk(
+    agent: Agent,
+    cfg: ExperimentConfig,
+    state: TrainState,
+    chunk: Chunk,
+    modes: np.ndarray,
+    sharding: jax.sharding.NamedSharding | None = None,
+):
+    """Run one chunk; returns (state, host-side numpy metrics). With `sharding`, inputs are placed on the
+    runs mesh like the state, and the compiled program runs on every device of it."""
     if chunk.kind == "train":
-        state, m = train_chunk(agent, cfg.env.modes, state, jnp.asarray(modes[:, chunk.start : chunk.start + chunk.n]))
+        chunk_modes = shard(jnp.asarray(modes[:, chunk.start : chunk.start + chunk.n]), sharding)
+        state, m = train_chunk(agent, cfg.env.modes, state, chunk_modes)
     else:
-        m = test_phase(
-            agent, cfg.env.modes, cfg.env.n_modes, cfg.protocol.test_episodes_per_mode, state, test_keys(cfg, chunk.n)
-        )
+        p = cfg.protocol
+        keys = shard(test_keys(cfg, chunk.n), sharding)
+        m = test_phase(agent, cfg.env.modes, cfg.env.n_modes, p.test_episodes_per_mode, p.test_parallel, state, keys)
     return state, jax.tree_util.tree_map(np.asarray, jax.device_get(m))
 
 
@@ -269,8 +403,15 @@ def run(
     progress: bool = True,
     checkpoint_every: int = 1,
     on_chunk: Callable[[int, Chunk, dict], None] | None = None,
+    check_divergence: bool = True,
+    devices: int | None = None,
 ) -> dict[str, Any]:
     """Run the whole protocol of `cfg` for all its seeds; write results (and checkpoints) under `out`.
+
+    `check_divergence`: raise DivergenceError at the first non-finite metric (default). Off, a diverged run
+    keeps its NaN metrics and the others go on (runs are independent): a search marks that trial failed.
+    `devices`: local devices to shard the runs over (None: all; see `runs_sharding`). Results do not depend
+    on it.
 
     Returns {'state': final batched TrainState, 'tests'/'train'/'windows': DataFrames, 'summary': dict,
     'wall_s': float}. With `resume`, continues from the newest valid checkpoint in `out`.
@@ -284,10 +425,12 @@ def run(
     if not isinstance(checkpoint_every, int) or checkpoint_every < 1:
         raise ConfigError(f"checkpoint_every = {checkpoint_every!r} is invalid: allowed a positive int")
     t0 = time.time()
+    sharding = runs_sharding(cfg.runs, devices)
     agent = build_agent(cfg)
     modes = training_modes(cfg)
     chunks = plan(cfg.protocol)
-    state = init_state(agent, cfg)
+    state = shard(init_state(agent, cfg), sharding)
+    seeds = cfg.run_seeds
     store = ResultsStore(out)
     first, ckpt, fp = 0, None, fingerprint(cfg.to_dict())
     lock = None
@@ -302,6 +445,7 @@ def run(
         step = ckpt.latest() if resume else None
         if step is not None:
             state, meta = ckpt.restore(step, state, fp)
+            state = shard(state, sharding)
             first = int(meta["chunk"]) + 1
             store = ResultsStore.load(out)
             store.truncate(int(meta["chunk"]))
@@ -317,17 +461,18 @@ def run(
         for k in range(first, len(chunks)):
             c = chunks[k]
             t = time.time()
-            state, m = run_chunk(agent, cfg, state, c, modes)
-            check_finite(m, c, cfg.seeds)  # before anything of this chunk is written
-            if c.kind == "train" and state.tracker is not None:
-                check_finite({"detector.lam": np.asarray(state.tracker.lam)[None]}, c, cfg.seeds)
+            state, m = run_chunk(agent, cfg, state, c, modes, sharding)
+            if check_divergence:  # before anything of this chunk is written
+                check_finite(m, c, seeds)
+                if c.kind == "train" and state.tracker is not None:
+                    check_finite({"detector.lam": np.asarray(state.tracker.lam)[None]}, c, seeds)
             if c.kind == "train":
-                store.add("train", train_rows(m, cfg.seeds, c.start, k))
-                store.add("windows", window_rows(m, cfg.seeds, c.start, k))
+                store.add("train", _with_setting(train_rows(m, seeds, c.start, k), cfg))
+                store.add("windows", _with_setting(window_rows(m, seeds, c.start, k), cfg))
                 bar.update(c.n)
                 bar.set_postfix(eps_s=f"{c.n / (time.time() - t):.1f}", train_succ=f"{m['success'].mean():.2f}")
             else:
-                store.add("tests", test_rows(m, cfg.seeds, c.n, c.start, k))
+                store.add("tests", _with_setting(test_rows(m, seeds, c.n, c.start, k), cfg))
                 bar.set_postfix(test_succ=f"{m['success'].mean():.2f}")
             store.flush()
             if ckpt is not None and ((k + 1) % checkpoint_every == 0 or k == len(chunks) - 1):
@@ -340,12 +485,18 @@ def run(
             ckpt.close()
         _unlock(lock)
     summary = summarize(store, cfg.env.n_modes)
+    if cfg.population:
+        summary["settings"] = [
+            {"setting": k, "values": cfg.population[k], **summarize(store, cfg.env.n_modes, setting=k)}
+            for k in range(cfg.n_settings)
+        ]
     summary.update(
         agent=cfg.agent,
         env=cfg.env.name,
         modes=cfg.env.modes,
         seeds=list(cfg.seeds),
         device=jax.devices()[0].device_kind,
+        devices=1 if sharding is None else sharding.mesh.size,
         wall_s=round(time.time() - t0, 2),
     )
     if out is not None:
@@ -356,6 +507,13 @@ def run(
         "wall_s": time.time() - t0,
         **{t: store.frame(t) for t in ("tests", "train", "windows")},
     }
+
+
+def _with_setting(rows, cfg: ExperimentConfig):
+    """Tag table rows with the population setting of their run."""
+    if len(rows):
+        rows.insert(rows.columns.get_loc("run") + 1, "setting", np.asarray(cfg.run_settings)[rows["run"].to_numpy()])
+    return rows
 
 
 def _lock(out: str):

@@ -179,9 +179,18 @@ def success_curve(tests: pd.DataFrame) -> pd.DataFrame:
     )
 
 
-def summarize(store: ResultsStore, n_modes: int) -> dict:
-    """Final-phase success per mode and overall; detector matched accuracy and modules used."""
-    tests, train, windows = store.frame("tests"), store.frame("train"), store.frame("windows")
+def summarize(store: ResultsStore, n_modes: int, setting: int | None = None) -> dict:
+    """Final-phase success per mode and overall; detector matched accuracy and modules used.
+
+    `setting`: only the runs of that population setting (tables with a `setting` column)."""
+    frames = [store.frame(t) for t in ("tests", "train", "windows")]
+    if setting is not None:
+        frames = [f[f["setting"] == setting] if len(f) else f for f in frames]
+    return summarize_frames(*frames, n_modes=n_modes)
+
+
+def summarize_frames(tests: pd.DataFrame, train: pd.DataFrame, windows: pd.DataFrame, n_modes: int) -> dict:
+    """`summarize` on the three tables."""
     out: dict[str, Any] = {}
     if len(tests):
         last = tests[tests["phase"] == tests["phase"].max()]

@@ -136,3 +136,80 @@ def bench_ant_step(runs: int, actions: int = 5) -> dict[str, Any]:
         out[f"{label}_physics_steps_per_s_total"] = actions * env.frame_skip * runs / (time.perf_counter() - t)
     out["ours_vs_raw"] = out["ours_physics_steps_per_s_total"] / out["raw_mjx_physics_steps_per_s_total"]
     return out
+
+
+def bench_ant_collect(runs: int, actions: int = 10) -> dict[str, Any]:
+    """The cohac agent acting on the ant (networks + detector scoring + env, one training episode of `actions`
+    primitive actions per run, no updates) vs raw `mjx.step` x frame skip of the same model and run count.
+
+    The full training program cannot hold replay rings for thousands of runs, so this is the part of the agent
+    that runs beside the physics at every step."""
+    from mujoco import mjx
+
+    from cohac_jax import hac as H
+    from cohac_jax.envs import mode_params
+
+    cfg = workload_config("ant", runs, 1)
+    cfg = cfg.replace(env=cfg.env.replace(max_actions=actions), hac=cfg.hac.replace(buffer_episodes=1, batch_size=8))
+    agent = protocol.build_agent(cfg)
+    env = agent.hac.env
+    state = protocol.init_state(agent, cfg)
+    modes = jnp.zeros((runs,), jnp.int32)
+    params = jax.vmap(lambda m: mode_params(env.mode_table("torque_sign"), m))(modes)
+    keys = jax.random.split(jax.random.PRNGKey(1), runs)
+
+    @jax.jit
+    def act(state, keys):
+        ep = H.collect(agent.hac, state.agent, params, keys, True, None, None, agent.detector, state.tracker, 0)
+        return ep.core.steps
+
+    model = env.mjx_model
+
+    @jax.jit
+    def raw(keys):
+        goals = jnp.zeros((runs, 3))
+        d = jax.vmap(env.reset)(params, keys, goals)
+
+        def one(d):
+            return jax.lax.fori_loop(0, actions * env.frame_skip, lambda _, x: mjx.step(model, x), d)
+
+        return jax.vmap(one)(d)
+
+    out = {"workload": "ant-collect", "runs": runs, "actions": actions, "device": _device()}
+    for label, fn, args in (("agent", act, (state, keys)), ("raw_mjx", raw, (keys,))):
+        t = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        out[f"{label}_compile_s"] = time.perf_counter() - t
+        t = time.perf_counter()
+        r = fn(*args)
+        jax.block_until_ready(r)
+        secs = time.perf_counter() - t
+        steps = int(np.asarray(r).sum()) if label == "agent" else runs * actions
+        out[f"{label}_physics_steps_per_s_total"] = steps * env.frame_skip / secs
+    out["agent_vs_raw"] = out["agent_physics_steps_per_s_total"] / out["raw_mjx_physics_steps_per_s_total"]
+    return out
+
+
+def bench_test_phase(runs: int, per_mode: int, agent: str = "cohac") -> dict[str, Any]:
+    """One test phase of the thesis pendulum agent (untrained: episodes run to the 1000-action budget), its
+    episodes side by side vs one after another, in the same process."""
+    cfg = workload_config("thesis-pendulum", runs, 1).replace(agent=agent)
+    a = protocol.build_agent(cfg)
+    state = protocol.init_state(a, cfg)
+    keys = protocol.test_keys(cfg, 0)
+    out = {"workload": "test-phase", "agent": agent, "runs": runs, "per_mode": per_mode, "device": _device()}
+    for parallel in (True, False):
+        args = (a, cfg.env.modes, cfg.env.n_modes, per_mode, parallel)
+        t = time.perf_counter()
+        compiled = protocol.test_phase.lower(*args, state, keys).compile()
+        out[f"compile_s_{'parallel' if parallel else 'sequential'}"] = time.perf_counter() - t
+        jax.block_until_ready(compiled(state, keys))
+        t = time.perf_counter()
+        m = compiled(state, keys)
+        jax.block_until_ready(m)
+        secs = time.perf_counter() - t
+        key = "parallel" if parallel else "sequential"
+        out[f"{key}_s"] = secs
+        out[f"{key}_steps_per_s_total"] = float(np.asarray(m["length"]).sum()) / secs
+    out["speedup"] = out["sequential_s"] / out["parallel_s"]
+    return out

@@ -138,7 +138,7 @@ class DetectorConfig(_Base):
 # State
 # ----------------------------------------------------------------------------------------------
 # DetectorConfig fields that are traced per run (a population varies them without recompiling)
-HYPER_FIELDS = ("lr", "alpha", "window_alpha", "phi", "sigma", "delta")
+HYPER_FIELDS = ("lr", "alpha", "window_alpha", "phi", "sigma", "delta", "warmup_windows")
 
 
 @struct.dataclass
@@ -151,10 +151,12 @@ class DetectorHyper:
     phi: Array
     sigma: Array
     delta: Array
+    warmup_windows: Array  # int32
 
     @classmethod
     def of(cls, cfg: DetectorConfig) -> DetectorHyper:
-        return cls(*(jnp.asarray(getattr(cfg, f), jnp.float32) for f in HYPER_FIELDS))
+        f = lambda name: jnp.asarray(getattr(cfg, name), jnp.float32)
+        return cls(*(f(n) for n in HYPER_FIELDS[:-1]), jnp.asarray(cfg.warmup_windows, jnp.int32))
 
 
 @struct.dataclass
@@ -403,7 +405,7 @@ class Detector:
         sample_window = lambda k: self._sample_window(w, k)
 
         # 1. a candidate in the first free slot, trained from its initial values on the window (line 17)
-        warm = state.n_windows < cfg.warmup_windows
+        warm = state.n_windows < hp.warmup_windows
         spawn = (~warm) & (jnp.sum(state.live) < cfg.spawn_cap)
         cand = jnp.argmin(state.live).astype(jnp.int32)  # first non-live slot (0 if none: then spawn is False)
         is_cand = (jnp.arange(M) == cand) & spawn

@@ -402,6 +402,7 @@ def run(
     resume: bool = False,
     progress: bool = True,
     checkpoint_every: int = 1,
+    checkpoint: bool = True,
     on_chunk: Callable[[int, Chunk, dict], None] | None = None,
     check_divergence: bool = True,
     devices: int | None = None,
@@ -410,8 +411,9 @@ def run(
 
     `check_divergence`: raise DivergenceError at the first non-finite metric (default). Off, a diverged run
     keeps its NaN metrics and the others go on (runs are independent): a search marks that trial failed.
-    `devices`: local devices to shard the runs over (None: all; see `runs_sharding`). Results do not depend
-    on it.
+    `checkpoint`: False writes only the tables (a run that cannot resume, e.g. to bring results back from a
+    remote machine without the replay rings). `devices`: local devices to shard the runs over (None: all; see
+    `runs_sharding`); results do not depend on it.
 
     Returns {'state': final batched TrainState, 'tests'/'train'/'windows': DataFrames, 'summary': dict,
     'wall_s': float}. With `resume`, continues from the newest valid checkpoint in `out`.
@@ -422,6 +424,8 @@ def run(
     from cohac_jax.results import ResultsStore, atomic_write_json, summarize, test_rows, train_rows, window_rows
 
     check(cfg)
+    if resume and not checkpoint:
+        raise RunDirError("resume needs checkpoints: run without checkpoint=False (--no-checkpoint)")
     if not isinstance(checkpoint_every, int) or checkpoint_every < 1:
         raise ConfigError(f"checkpoint_every = {checkpoint_every!r} is invalid: allowed a positive int")
     t0 = time.time()
@@ -441,8 +445,9 @@ def run(
         except BaseException:
             _unlock(lock)
             raise
-        ckpt = Checkpointer(os.path.join(out, "checkpoints"))
-        step = ckpt.latest() if resume else None
+        if checkpoint:
+            ckpt = Checkpointer(os.path.join(out, "checkpoints"))
+        step = ckpt.latest() if (resume and ckpt is not None) else None
         if step is not None:
             state, meta = ckpt.restore(step, state, fp)
             state = shard(state, sharding)

@@ -199,3 +199,35 @@ def test_parallel_test_episodes_with_a_detector_share_the_lead_episode():
     assert par["usage"].shape == seq["usage"].shape == (2, 5, 2, 2)
     # every test step acted with some module
     np.testing.assert_array_equal(par["usage"].sum(-1), par["length"])
+
+
+def test_envs_per_run_collects_episodes_side_by_side():
+    """envs_per_run = 2: every episode gets its row, the pair shares a mode, the detector follows the first of
+    each pair, the rings get both episodes and the updates double."""
+    cfg = tiny("cohac", chunk=4, episodes=8).replace(env=EnvConfig(modes="torque_sign", max_actions=40, switch_every=4))
+    cfg = cfg.replace(protocol=cfg.protocol.replace(envs_per_run=2, test_every=4))
+    r = protocol.run(cfg, progress=False)
+    tr = r["train"]
+    assert sorted(tr["episode"].unique()) == list(range(8)) and len(tr) == 8 * 2
+    assert tr.groupby(["run", "true_mode"]).size().tolist() == [4, 4, 4, 4]
+    # the pair's episodes differ (own keys), but share the per-run losses
+    pair = tr[(tr["run"] == 0) & tr["episode"].isin([2, 3])]
+    assert pair["critic_loss_0"].nunique() == 1
+    # windows are logged only with the first episode of each pair
+    assert set(r["windows"]["episode"] % 2) <= {0} and len(r["windows"])
+    # the rings hold both episodes' transitions
+    last = tr[tr["episode"] == 7].set_index("run")["buffer_0"]
+    rows = tr.groupby("run")["length"].sum()  # level-0 rows = primitive actions
+    assert (last <= rows * (1 + cfg.hac.her_goals)).all() and (last > 0).all()
+    # after the first step the level-0 ring holds at least one transition per action of both episodes
+    first = tr[tr["episode"] == 0].set_index("run")["buffer_0"]
+    assert (first >= tr[tr["episode"] < 2].groupby("run")["length"].sum()).all()
+
+
+def test_envs_per_run_must_divide_the_protocol():
+    with pytest.raises(ConfigError, match="envs_per_run"):
+        ProtocolConfig(episodes=10, test_every=5, envs_per_run=2)
+    with pytest.raises(ConfigError, match="switch_every"):
+        tiny(episodes=8, chunk=4).replace(
+            protocol=ProtocolConfig(episodes=8, test_every=4, chunk_episodes=4, envs_per_run=2)
+        )

@@ -22,13 +22,13 @@ def test_a_nan_stops_the_run_at_the_next_chunk_and_keeps_what_was_written(tmp_pa
     cfg = tiny("hac", chunk=2)
     real, calls = protocol.train_chunk, []
 
-    def poisoned(agent, mode_set, state, modes):
+    def poisoned(agent, mode_set, n_envs, state, modes):
         calls.append(1)
         if len(calls) == 3:  # the chunk of episodes 4..5: poison run 1's bottom critic
             lv = state.agent.levels[0]
             bad = jax.tree_util.tree_map(lambda x: x.at[1].set(jnp.nan), lv.critic)
             state = state.replace(agent=state.agent.replace(levels=(lv.replace(critic=bad), *state.agent.levels[1:])))
-        return real(agent, mode_set, state, modes)
+        return real(agent, mode_set, n_envs, state, modes)
 
     monkeypatch.setattr(protocol, "train_chunk", poisoned)
     with pytest.raises(DivergenceError, match=r"run 1 \(seed 1\), training episode 4"):

@@ -71,7 +71,7 @@ def _time_chunk(cfg: ExperimentConfig) -> tuple[float, float, int, int]:
     modes = jnp.asarray(protocol.training_modes(cfg))
     state = protocol.init_state(agent, cfg)
     t = time.perf_counter()
-    compiled = protocol.train_chunk.lower(agent, cfg.env.modes, state, modes).compile()
+    compiled = protocol.train_chunk.lower(agent, cfg.env.modes, cfg.protocol.envs_per_run, state, modes).compile()
     compile_s = time.perf_counter() - t
     state, m = compiled(state, modes)  # warm-up: buffers fill, every code path runs once
     jax.block_until_ready(m)

@@ -456,8 +456,13 @@ def collect(
     tracker_state: PyTree = None,
     moduled_level: int = 0,
     learn_tracker: bool = True,
+    n_envs: int = 1,
 ) -> Episode:
     """Run one episode for every run of the batch (leading axis of all inputs).
+
+    `n_envs` > 1: the batch is runs x n_envs episodes (run-major), collected side by side by each run's
+    agent; the detector state is per run (leading axis runs) and follows each run's first episode, whose
+    active module every episode of the run acts with (they share one mode).
 
     `modules` (runs, L) fixes the module each level uses (0 for plain HAC; the true mode for an
     oracle). With a `tracker`, the moduled level follows the detector's active module step by step; the
@@ -465,7 +470,9 @@ def collect(
     the loop: the window update runs under a batch-level `cond`, so it costs nothing on steps where
     no run's window is full.
     """
-    runs = key.shape[0]
+    runs = key.shape[0]  # episodes in the batch (runs x n_envs)
+    n_runs = runs // n_envs
+    lead = lambda x: x.reshape(n_runs, n_envs, *x.shape[1:])[:, 0]  # each run's first episode
     modules = jnp.zeros((runs, hac.L), jnp.int32) if modules is None else modules
     context = jnp.zeros((runs, 0)) if context is None else context
     n_mod = hac.levels[moduled_level].n_modules
@@ -478,13 +485,15 @@ def collect(
     if tracker is not None and learn_tracker:
         W = hac.env.max_actions // tracker.window + 2  # windows one episode can close
         example = tracker.window_record(jax.tree_util.tree_map(lambda x: x[0], tracker_state))
-        windows = jax.tree_util.tree_map(lambda x: jnp.zeros((runs, W, *jnp.shape(x)), jnp.result_type(x)), example)
+        windows = jax.tree_util.tree_map(lambda x: jnp.zeros((n_runs, W, *jnp.shape(x)), jnp.result_type(x)), example)
     else:
         windows = None
-    tkeys = jax.vmap(lambda k: jax.random.fold_in(k, 1))(key)
+    tkeys = jax.vmap(lambda k: jax.random.fold_in(k, 1))(lead(key))
 
     def current_modules(ts):
-        return modules if tracker is None else modules.at[:, moduled_level].set(jax.vmap(tracker.active)(ts))
+        if tracker is None:
+            return modules
+        return modules.at[:, moduled_level].set(jnp.repeat(jax.vmap(tracker.active)(ts), n_envs, axis=0))
 
     def body(carry):
         core, rows, ts, usage, windows, n_windows, it = carry
@@ -493,7 +502,9 @@ def collect(
         usage = usage + jax.nn.one_hot(mods[:, moduled_level], n_mod, dtype=jnp.int32) * running[:, None]
         core, rows, (o, a, o2) = jax.vmap(lambda *x: step(hac, *x, train))(agent, env_params, mods, context, core, rows)
         if tracker is not None:
-            ts = jax.vmap(lambda *x: tracker.observe(*x, record=learn_tracker))(ts, o, a, o2, running)
+            ts = jax.vmap(lambda *x: tracker.observe(*x, record=learn_tracker))(
+                ts, lead(o), lead(a), lead(o2), lead(running)
+            )
             if learn_tracker:
                 full = jax.vmap(tracker.window_full)(ts)
 
@@ -518,7 +529,7 @@ def collect(
         return core, rows, ts, usage, windows, n_windows, it + 1
 
     windows_cap = 0 if windows is None else jax.tree_util.tree_leaves(windows)[0].shape[1]
-    init = (core, rows, tracker_state, usage, windows, jnp.zeros((runs,), jnp.int32), jnp.zeros((), jnp.int32))
+    init = (core, rows, tracker_state, usage, windows, jnp.zeros((n_runs,), jnp.int32), jnp.zeros((), jnp.int32))
     core, rows, ts, usage, windows, n_windows, _ = jax.lax.while_loop(lambda c: jnp.any(~c[0].done), body, init)
     return Episode(core, rows, ts, usage, windows, n_windows)
 
@@ -593,8 +604,10 @@ def store(hac: Hac, agent: AgentState, rows: tuple[Rows, ...], n_rows: Array, ke
 # ----------------------------------------------------------------------------------------------
 # Learning
 # ----------------------------------------------------------------------------------------------
-def learn(hac: Hac, agent: AgentState, trains: tuple[Array, ...], key: Array) -> tuple[AgentState, dict]:
-    """`updates_per_episode` minibatch updates of every level of one run, fused into one scan.
+def learn(
+    hac: Hac, agent: AgentState, trains: tuple[Array, ...], key: Array, n_updates: int | None = None
+) -> tuple[AgentState, dict]:
+    """`n_updates` (default `updates_per_episode`) minibatch updates of every level of one run, fused into one scan.
 
     `trains[i]` (n_modules,) masks which modules of level i train (those that collected this episode);
     a module trains only once its ring holds a batch.
@@ -623,7 +636,8 @@ def learn(hac: Hac, agent: AgentState, trains: tuple[Array, ...], key: Array) ->
                 metrics[f"{name}_{i}"] = jnp.sum(jnp.where(keep, v, 0.0)) / w
         return tuple(new), metrics
 
-    levels, metrics = jax.lax.scan(one_update, agent.levels, jax.random.split(key, cfg.updates_per_episode))
+    n = cfg.updates_per_episode if n_updates is None else n_updates
+    levels, metrics = jax.lax.scan(one_update, agent.levels, jax.random.split(key, n))
     metrics = jax.tree_util.tree_map(lambda x: x.mean(0) if x.shape[0] else jnp.zeros(()), metrics)
     return agent.replace(levels=levels), metrics
 
@@ -654,51 +668,91 @@ def _inputs(hac: Hac, wiring: Wiring, true_mode: Array):
     return modules, context
 
 
-def train_episode(hac: Hac, wiring: Wiring, state: TrainState, env_params: PyTree, true_mode: Array):
-    """One training episode of every run (batched state): collect, store, learn."""
+def train_episode(hac: Hac, wiring: Wiring, state: TrainState, env_params: PyTree, true_mode: Array, n_envs: int = 1):
+    """One training step of every run (batched state): collect, store, learn.
+
+    `n_envs` episodes per run are collected side by side (same mode, `true_mode` (runs,)), all stored, then
+    `n_envs * updates_per_episode` updates: the updates per collected episode are unchanged. Metrics have
+    leaves (runs, ...) for one episode per run, (runs, n_envs, ...) for more."""
+    runs, N = true_mode.shape[0], n_envs
     keys = jax.vmap(lambda k: jax.random.split(k, 4))(state.key)
-    modules, context = _inputs(hac, wiring, true_mode)
+    spread = lambda tree: jax.tree_util.tree_map(lambda x: jnp.repeat(x, N, axis=0), tree)
+    if N == 1:
+        ep_keys, acting = keys[:, 0], state.agent
+    else:
+        ep_keys = jax.vmap(lambda k: jax.random.split(k, N))(keys[:, 0]).reshape(runs * N, -1)
+        # the episodes of a run act with its networks: a copy per episode (buffers stay out of the loop)
+        acting = AgentState(spread(state.agent.levels), (), spread(state.agent.hp))
+    modules, context = _inputs(hac, wiring, jnp.repeat(true_mode, N))
     ep = collect(
         hac,
-        state.agent,
-        env_params,
-        keys[:, 0],
+        acting,
+        spread(env_params) if N > 1 else env_params,
+        ep_keys,
         True,
         modules,
         context,
         wiring.tracker,
         state.tracker,
         wiring.moduled_level,
+        n_envs=N,
     )
     core, rows = ep.core, ep.rows
-    agent = jax.vmap(lambda a, r, n, k: store(hac, a, r, n, k))(state.agent, rows, core.n_rows, keys[:, 1])
+    # per run: (N, ...) episodes
+    per_run = lambda tree: jax.tree_util.tree_map(lambda x: x.reshape(runs, N, *x.shape[1:]), tree)
+    rows_r, n_rows_r = per_run(rows), per_run(core.n_rows)
+    agent = jax.vmap(lambda a, r, n, k: store_episodes(hac, a, r, n, k))(state.agent, rows_r, n_rows_r, keys[:, 1])
     pre = state.episode < hac.cfg.pretrain_episodes  # (runs,)
 
     def trains_of(rows_run, n_rows, p):
-        # a module trains after an episode only if it collected transitions in it
+        # a module trains after an episode only if it collected transitions in it (in any of the run's episodes)
         out = []
         for i, lv in enumerate(hac.levels):
-            valid = (jnp.arange(lv.max_rows) < n_rows[i]).astype(jnp.int32)
-            collected = jax.ops.segment_sum(valid, rows_run[i].module, num_segments=lv.n_modules) > 0
+            valid = (jnp.arange(lv.max_rows)[None] < n_rows[:, i, None]).astype(jnp.int32)
+            seg = lambda v, m, lv=lv: jax.ops.segment_sum(v, m, num_segments=lv.n_modules)
+            collected = jax.vmap(seg)(valid, rows_run[i].module).sum(0) > 0
             out.append(collected & ~p)
         return tuple(out)
 
-    trains = jax.vmap(trains_of)(rows, core.n_rows, pre)
-    agent, losses = jax.vmap(lambda a, t, k: learn(hac, a, t, k))(agent, trains, keys[:, 2])
+    trains = jax.vmap(trains_of)(rows_r, n_rows_r, pre)
+    n_updates = hac.cfg.updates_per_episode * N
+    agent, losses = jax.vmap(lambda a, t, k: learn(hac, a, t, k, n_updates))(agent, trains, keys[:, 2])
+    # per-episode metrics (runs * N, ...) -> (runs, N, ...); per-run ones repeated over the run's episodes
+    per_ep = lambda x: x.reshape(runs, N, *x.shape[1:])
+    per_run_rep = lambda x: jnp.repeat(x[:, None], N, axis=1)
     metrics = {
-        "success": core.success,
-        "length": core.steps,
-        "true_mode": true_mode,
-        "usage": ep.usage,
-        **{f"rows_{i}": core.n_rows[:, i] for i in range(hac.L)},
-        **{f"buffer_{i}": agent.buffers[i].size.sum(axis=-1) for i in range(hac.L)},
-        **{f"reached_{i}": _subgoal_hit_rate(hac, i, rows[i], core.n_rows[:, i]) for i in range(1, hac.L)},
-        **losses,
+        "success": per_ep(core.success),
+        "length": per_ep(core.steps),
+        "true_mode": per_run_rep(true_mode),
+        "usage": per_ep(ep.usage),
+        **{f"rows_{i}": per_ep(core.n_rows[:, i]) for i in range(hac.L)},
+        **{f"buffer_{i}": per_run_rep(agent.buffers[i].size.sum(axis=-1)) for i in range(hac.L)},
+        **{f"reached_{i}": per_ep(_subgoal_hit_rate(hac, i, rows[i], core.n_rows[:, i])) for i in range(1, hac.L)},
+        **{k: per_run_rep(v) for k, v in losses.items()},
     }
     if wiring.tracker is not None:
-        metrics["windows"] = ep.windows
-        metrics["n_windows"] = ep.n_windows
-    return state.replace(agent=agent, tracker=ep.tracker, key=keys[:, 3], episode=state.episode + 1), metrics
+        # the detector follows each run's first episode: its windows are logged with that episode
+        first = lambda x: jnp.zeros((runs, N, *x.shape[1:]), x.dtype).at[:, 0].set(x)
+        metrics["windows"] = jax.tree_util.tree_map(first, ep.windows)
+        metrics["n_windows"] = first(ep.n_windows)
+    if N == 1:
+        metrics = jax.tree_util.tree_map(lambda x: x[:, 0], metrics)
+    new = state.replace(agent=agent, tracker=ep.tracker, key=keys[:, 3], episode=state.episode + N)
+    return new, metrics
+
+
+def store_episodes(hac: Hac, agent: AgentState, rows: tuple[Rows, ...], n_rows: Array, key: Array) -> AgentState:
+    """Write one run's N episodes (leading axis of `rows` and `n_rows` (N, L)) into its replay rings, in order."""
+    N = n_rows.shape[0]
+    if N == 1:
+        return store(hac, agent, jax.tree_util.tree_map(lambda x: x[0], rows), n_rows[0], key)
+    keys = jax.random.split(key, N * hac.L).reshape(N, hac.L, -1)
+    buffers = []
+    for i in range(hac.L):
+        trans, mask, module = jax.vmap(lambda r, n, k, i=i: expand(hac, i, r, n[i], k[i]))(rows[i], n_rows, keys)
+        flat = lambda x: x.reshape(-1, *x.shape[2:])
+        buffers.append(replay.add(agent.buffers[i], jax.tree_util.tree_map(flat, trans), flat(mask), flat(module)))
+    return agent.replace(buffers=tuple(buffers))
 
 
 def _subgoal_hit_rate(hac: Hac, i: int, rows: Rows, n_rows: Array) -> Array:

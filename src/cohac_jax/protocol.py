@@ -52,12 +52,20 @@ class ProtocolConfig(_Base):
     # a mode's test episodes run side by side (see `test_phase`); False: one after another
     test_parallel: bool = True
     chunk_episodes: int = 50  # training episodes per compiled call (host granularity only)
+    # N training episodes collected side by side by each run's agent (same mode), then N x the updates:
+    # 1 is the thesis's sequential protocol; more cuts a run's wall time (the ant) at the same updates per episode
+    envs_per_run: int = 1
 
     def __post_init__(self) -> None:
         _int(self, "episodes", 1)
         _int(self, "test_every", 1)
         _int(self, "test_episodes_per_mode", 0)
         _int(self, "chunk_episodes", 1)
+        _int(self, "envs_per_run", 1, 4096)
+        n = self.envs_per_run
+        for name in ("episodes", "test_every", "chunk_episodes"):
+            if getattr(self, name) % n:
+                _fail("ProtocolConfig", name, getattr(self, name), f"a multiple of envs_per_run = {n}")
         for name in ("test_advances_schedule", "test_parallel"):
             if not isinstance(getattr(self, name), bool):
                 _fail("ProtocolConfig", name, getattr(self, name), "True or False")
@@ -108,6 +116,16 @@ class ExperimentConfig(_Base):
         if self.agent not in AGENTS:
             _fail("ExperimentConfig", "agent", self.agent, f"one of {list(AGENTS)}")
         check_agent(self.agent, self.hac.levels, self.moduled_level, self.env.n_modes, self.detector)
+        n, p = self.protocol.envs_per_run, self.protocol
+        if self.env.switch_every % n:
+            _fail("EnvConfig", "switch_every", self.env.switch_every, f"a multiple of protocol.envs_per_run = {n}")
+        if p.test_advances_schedule and (p.test_episodes_per_mode * self.env.n_modes) % n:
+            _fail(
+                "ProtocolConfig",
+                "test_episodes_per_mode",
+                p.test_episodes_per_mode,
+                f"with test_advances_schedule, test episodes per phase a multiple of envs_per_run = {n}",
+            )
         if not isinstance(self.population, tuple):
             _fail("ExperimentConfig", "population", self.population, "a tuple of dicts")
         for k, setting in enumerate(self.population):
@@ -214,14 +232,19 @@ def _params(agent: Agent, mode_set: str, modes: jax.Array) -> PyTree:
     return jax.vmap(lambda m: mode_params(table, m))(modes)
 
 
-@partial(jax.jit, static_argnums=(0, 1), donate_argnums=(2,))
-def train_chunk(agent: Agent, mode_set: str, state: TrainState, modes: jax.Array):
-    """Training episodes of every run: `modes` (runs, n) is each episode's mode. Metrics (n, runs, ...)."""
+@partial(jax.jit, static_argnums=(0, 1, 2), donate_argnums=(3,))
+def train_chunk(agent: Agent, mode_set: str, n_envs: int, state: TrainState, modes: jax.Array):
+    """Training episodes of every run: `modes` (runs, n) is each episode's mode. Metrics (n, runs, ...).
+
+    `n_envs` episodes at a time per run (n a multiple of it; each group of n_envs shares one mode)."""
 
     def body(s, m):
-        return train_episode(agent.hac, agent.wiring, s, _params(agent, mode_set, m), m)
+        return train_episode(agent.hac, agent.wiring, s, _params(agent, mode_set, m), m, n_envs)
 
-    return jax.lax.scan(body, state, modes.T)
+    state, m = jax.lax.scan(body, state, modes[:, ::n_envs].T)
+    if n_envs > 1:  # (steps, runs, n_envs, ...) -> (episodes, runs, ...)
+        m = jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, 2, 1).reshape(-1, *x.shape[1:2], *x.shape[3:]), m)
+    return state, m
 
 
 @partial(jax.jit, static_argnums=(0, 1, 2, 3, 4))
@@ -331,7 +354,7 @@ def run_chunk(
     runs mesh like the state, and the compiled program runs on every device of it."""
     if chunk.kind == "train":
         chunk_modes = shard(jnp.asarray(modes[:, chunk.start : chunk.start + chunk.n]), sharding)
-        state, m = train_chunk(agent, cfg.env.modes, state, chunk_modes)
+        state, m = train_chunk(agent, cfg.env.modes, cfg.protocol.envs_per_run, state, chunk_modes)
     else:
         p = cfg.protocol
         keys = shard(test_keys(cfg, chunk.n), sharding)

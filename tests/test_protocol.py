@@ -189,16 +189,15 @@ def test_parallel_test_episodes_equal_sequential_ones_without_a_detector():
     np.testing.assert_array_equal(par["success"], seq["success"])
 
 
-def test_parallel_test_episodes_with_a_detector_share_the_lead_episode():
-    """With a detector the first episode of each mode runs alone and equals the sequential one; the rest
-    start from the detector state it leaves."""
+def test_parallel_test_episodes_equal_sequential_ones_with_a_detector():
+    """With a detector, every episode after a mode's first starts from the detector state the first leaves, in
+    both executions: side by side == one after another."""
     cfg = tiny("cohac")
     par, seq = _phase(cfg, True), _phase(cfg, False)
-    np.testing.assert_array_equal(par["length"][0, 0], seq["length"][0, 0])
-    np.testing.assert_array_equal(par["usage"][0, 0], seq["usage"][0, 0])
     assert par["usage"].shape == seq["usage"].shape == (2, 5, 2, 2)
-    # every test step acted with some module
-    np.testing.assert_array_equal(par["usage"].sum(-1), par["length"])
+    for k in ("length", "success", "usage"):
+        np.testing.assert_array_equal(par[k], seq[k])
+    np.testing.assert_array_equal(par["usage"].sum(-1), par["length"])  # every test step acted with a module
 
 
 def test_envs_per_run_collects_episodes_side_by_side():

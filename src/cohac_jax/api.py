@@ -95,7 +95,7 @@ def evaluate(result: Results, episodes_per_mode: int = 200, phase: int = 10_000)
         cfg.env.modes,
         cfg.env.n_modes,
         episodes_per_mode,
-        cfg.protocol.test_parallel,
+        protocol.parallel_tests(cfg.protocol),
         result.state,
         protocol.test_keys(cfg, phase),
     )

@@ -37,7 +37,8 @@ def _unpack(restored: PyTree, like: PyTree) -> PyTree:
 def fingerprint(config_dict: dict) -> str:
     """What must match for a checkpoint to be resumable: the config, except host-side slicing."""
     d = json.loads(json.dumps(config_dict, default=list))
-    d.get("protocol", {}).pop("chunk_episodes", None)
+    for host_side in ("chunk_episodes", "test_parallel"):  # how the protocol executes, not what it computes
+        d.get("protocol", {}).pop(host_side, None)
     return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
 
 

@@ -49,8 +49,9 @@ class ProtocolConfig(_Base):
     test_every: int = 200  # K: training episodes between test phases
     test_episodes_per_mode: int = 200
     test_advances_schedule: bool = False  # do test episodes count towards the mode schedule?
-    # a mode's test episodes run side by side (see `test_phase`); False: one after another
-    test_parallel: bool = True
+    # how a mode's test episodes execute (`test_phase`): True side by side, False one after another, None
+    # (default) side by side on an accelerator only. Speed only: results are the same either way
+    test_parallel: bool | None = None
     chunk_episodes: int = 50  # training episodes per compiled call (host granularity only)
     # N training episodes collected side by side by each run's agent (same mode), then N x the updates:
     # 1 is the thesis's sequential protocol; more cuts a run's wall time (the ant) at the same updates per episode
@@ -66,9 +67,10 @@ class ProtocolConfig(_Base):
         for name in ("episodes", "test_every", "chunk_episodes"):
             if getattr(self, name) % n:
                 _fail("ProtocolConfig", name, getattr(self, name), f"a multiple of envs_per_run = {n}")
-        for name in ("test_advances_schedule", "test_parallel"):
-            if not isinstance(getattr(self, name), bool):
-                _fail("ProtocolConfig", name, getattr(self, name), "True or False")
+        if not isinstance(self.test_advances_schedule, bool):
+            _fail("ProtocolConfig", "test_advances_schedule", self.test_advances_schedule, "True or False")
+        if self.test_parallel is not None and not isinstance(self.test_parallel, bool):
+            _fail("ProtocolConfig", "test_parallel", self.test_parallel, "None, True or False")
 
 
 # Numeric fields a population may vary across its runs (traced per run, so they share one program)
@@ -253,10 +255,11 @@ def test_phase(
 ):
     """One test phase: `per_mode` greedy episodes in each mode, for every run. `keys` (runs, 2).
 
-    `parallel`: the episodes of a mode run side by side (a vmap) instead of one after another. Without a
-    detector the episodes are independent, so this changes nothing but speed. With a detector, the mode's
-    first episode runs alone from the detector state of training (or of the previous mode), and the others
-    start from the detector state it ends with; sequentially, each episode starts from the previous one's.
+    With a detector, a mode's first test episode starts from the detector state that training (or the
+    previous mode's first episode) left, and every other episode of the mode starts from the state that the
+    first one ends with: so the episodes after the first are independent, and `parallel` (run them side by
+    side, a vmap; else a scan) changes only speed, never a result. Side by side is faster on a GPU; on a CPU
+    the batched while loop costs more per step than it saves.
 
     Returns metrics with leaves (n_modes, per_mode, runs, ...). The state is not changed."""
     has_tracker = agent.detector is not None
@@ -269,17 +272,24 @@ def test_phase(
             ks = jax.vmap(lambda k: jax.random.fold_in(jax.random.fold_in(k, m), j))(keys)
             return test_episode(agent.hac, agent.wiring, state.agent, tr, params, ks, modes)
 
-        if not parallel:
-            return jax.lax.scan(episode, tracker, jnp.arange(per_mode))
         first = 1 if has_tracker else 0
         if first:
             tracker, lead = episode(tracker, 0)
-        rest = jax.vmap(lambda j: episode(tracker, j)[1])(jnp.arange(first, per_mode))
+        js = jnp.arange(first, per_mode)
+        if parallel:
+            rest = jax.vmap(lambda j: episode(tracker, j)[1])(js)
+        else:
+            rest = jax.lax.scan(lambda c, j: (c, episode(tracker, j)[1]), None, js)[1]
         if first:
             rest = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b]), lead, rest)
         return tracker, rest
 
     return jax.lax.scan(one_mode, state.tracker, jnp.arange(n_modes))[1]
+
+
+def parallel_tests(p: ProtocolConfig) -> bool:
+    """`test_parallel` resolved: None means side by side on an accelerator, one after another on a CPU."""
+    return jax.default_backend() != "cpu" if p.test_parallel is None else p.test_parallel
 
 
 # ----------------------------------------------------------------------------------------------
@@ -358,7 +368,7 @@ def run_chunk(
     else:
         p = cfg.protocol
         keys = shard(test_keys(cfg, chunk.n), sharding)
-        m = test_phase(agent, cfg.env.modes, cfg.env.n_modes, p.test_episodes_per_mode, p.test_parallel, state, keys)
+        m = test_phase(agent, cfg.env.modes, cfg.env.n_modes, p.test_episodes_per_mode, parallel_tests(p), state, keys)
     return state, jax.tree_util.tree_map(np.asarray, jax.device_get(m))
 
 

@@ -20,6 +20,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", required=True)
     ap.add_argument("--quick", action="store_true", help="tiny sizes (a CPU check of the script)")
+    ap.add_argument("--first", type=int, default=None, help="only the first N measurements of the plan")
     args = ap.parse_args()
     q = args.quick
     plan = [
@@ -38,6 +39,7 @@ def main() -> None:
     ]
     if q:
         plan = [(k, {**a, "runs": min(a["runs"], 2)}) for k, a in plan if k != "training" or a["runs"] <= 8]
+    plan = plan[: args.first] if args.first else plan
     fns = {
         "training": B.bench_training,
         "test_phase": B.bench_test_phase,

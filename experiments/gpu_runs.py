@@ -1,6 +1,10 @@
 """Train several preset agents side by side on one machine (e.g. one GPU), each in its own process.
 
+A job is PRESET:AGENT, or PRESET:AGENT:LABEL:OVERRIDES (comma-separated `--set` overrides for that job only,
+its results under DIR/PRESET-LABEL).
+
     python experiments/gpu_runs.py --out DIR --limit-s 560 fig5_3:cohac fig5_3:hac fig5_6:oracle ...
+    python experiments/gpu_runs.py --out DIR fig5_3:cohac:tuned:detector.phi=0.4,detector.warmup_windows=60
 
 Each job is `cohac train --preset P --agent A --no-checkpoint --out DIR/P` (tables only: they are rewritten
 after every chunk, so a job stopped at the time limit leaves the longest prefix it ran). Every process gets
@@ -28,25 +32,29 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=None)
     ap.add_argument("--smoke", action="store_true")
     ap.add_argument("--set", dest="sets", action="append", default=[])
-    ap.add_argument("jobs", nargs="+", help="PRESET:AGENT")
+    ap.add_argument("jobs", nargs="+", help="PRESET:AGENT[:LABEL:OVERRIDES]")
     a = ap.parse_args()
     os.makedirs(a.out, exist_ok=True)
     env = {**os.environ, "XLA_PYTHON_CLIENT_PREALLOCATE": "false"}
     procs = []
     t0 = time.time()
     for job in a.jobs:
-        preset, agent = job.split(":")
+        preset, agent, *extra = job.split(":")
+        label, own = (extra[0], extra[1].split(",")) if extra else ("", [])
         name = preset + ("-smoke" if a.smoke else "")
+        folder = f"{preset}-{label}" if label else preset
         cmd = [sys.executable, "-m", "cohac_jax.cli", "train", "--preset", name, "--agent", agent]
-        cmd += ["--no-checkpoint", "--no-progress", "--out", os.path.join(a.out, preset)]
+        cmd += ["--no-checkpoint", "--no-progress", "--out", os.path.join(a.out, folder)]
+        for s in own:
+            cmd += ["--set", s]
         if a.seeds:
             cmd += ["--seeds", str(a.seeds)]
         if a.episodes:
             cmd += ["--episodes", str(a.episodes)]
         for s in a.sets:
             cmd += ["--set", s]
-        log = open(os.path.join(a.out, f"{preset}-{agent}.log"), "w")
-        procs.append((job, preset, agent, cmd, subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)))
+        log = open(os.path.join(a.out, f"{folder}-{agent}.log"), "w")
+        procs.append((job, folder, agent, cmd, subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)))
     records = []
     for job, preset, agent, cmd, p in procs:
         left = max(1.0, a.limit_s - (time.time() - t0))

@@ -31,10 +31,11 @@ def test_population_equals_each_setting_alone():
     # another population of the same shapes reuses the compiled programs
     from cohac_jax import protocol
 
-    compiled = (protocol.train_chunk._cache_size(), protocol.test_phase._cache_size())
+    programs = (protocol.train_chunk, protocol.test_phase, protocol._init_runs)
+    compiled = [f._cache_size() for f in programs]
     other = [{"detector.phi": 0.3 + 0.1 * k, "hac.tau": 0.01} for k in range(4)]
     cohac_jax.train(cfg, population=other)
-    assert (protocol.train_chunk._cache_size(), protocol.test_phase._cache_size()) == compiled
+    assert [f._cache_size() for f in programs] == compiled
     assert pop.train["setting"].nunique() == 4 and pop.train["run"].nunique() == 8
     parts = pop.settings()
     cols = ["episode", "seed", "length", "success", "critic_loss_0", "steps_module_0", "steps_module_1"]

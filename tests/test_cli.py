@@ -98,3 +98,16 @@ def test_sweep_runs_presets_in_parallel_processes_and_draws_one_report(tmp_path)
     assert list((out / "figures" / "quick-smoke").glob("*.png"))
     res = runner.invoke(app, ["sweep", "--smoke", "--only", "fig9_9", "--out", str(out)])
     assert res.exit_code == 2 and "unknown presets" in res.output
+
+
+def test_train_first_seed_and_no_checkpoint(tmp_path):
+    """--first-seed shifts the seeds (disjoint shares of runs per host); --no-checkpoint writes tables only."""
+    out = str(tmp_path / "q")
+    args = ["train", "--preset", "quick-smoke", "--agent", "hac", "--seeds", "2", "--first-seed", "5"]
+    res = runner.invoke(app, [*args, "--no-checkpoint", "--no-progress", "--out", out])
+    assert res.exit_code == 0, res.output
+    assert sorted(pd.read_csv(os.path.join(out, "hac", "tests.csv"))["seed"].unique()) == [5, 6]
+    assert not os.path.exists(os.path.join(out, "hac", "checkpoints"))
+    # a run without checkpoints cannot be resumed, and says so
+    res = runner.invoke(app, [*args, "--no-checkpoint", "--resume", "--no-progress", "--out", out])
+    assert res.exit_code != 0 and "checkpoints" in res.output

@@ -1,6 +1,8 @@
 """cohac-jax: Contextual Hierarchical Actor-Critic (CoHAC) and its baselines, in JAX.
 
-Public API: `Config` (= ExperimentConfig) and its parts, `presets`, `train`, `evaluate`, `load`.
+Public API: `Config` (= ExperimentConfig) and its parts, `presets`, `train`, `evaluate`, `load`, and
+`search` (Optuna hyper-parameter search over populations; the module is `cohac_jax.search` in sys.modules,
+the package attribute is the function).
 """
 
 from cohac_jax import presets
@@ -8,6 +10,7 @@ from cohac_jax.api import Results, evaluate, load, train
 from cohac_jax.config import ConfigError, EnvConfig, HacConfig
 from cohac_jax.detector import DetectorConfig
 from cohac_jax.protocol import ExperimentConfig, ProtocolConfig
+from cohac_jax.search import search
 
 Config = ExperimentConfig
 
@@ -24,5 +27,6 @@ __all__ = [
     "evaluate",
     "load",
     "presets",
+    "search",
     "train",
 ]

@@ -1,4 +1,4 @@
-"""The `cohac` command line: train, sweep, plot, presets, and `run` (the main job's default)."""
+"""The `cohac` command line: train, sweep, search, plot, presets, and `run` (the main job's default)."""
 
 from __future__ import annotations
 
@@ -24,7 +24,9 @@ def _fail(msg: str) -> None:
     raise typer.Exit(2)
 
 
-def _resolve(preset: str, seeds: int | None, episodes: int | None, overrides: list[str], only: list[str]):
+def _resolve(
+    preset: str, seeds: int | None, episodes: int | None, overrides: list[str], only: list[str], first_seed: int = 0
+):
     """Preset + command-line changes -> validated (label, config) pairs, before anything compiles."""
     from cohac_jax import presets
     from cohac_jax.config import ConfigError
@@ -38,7 +40,9 @@ def _resolve(preset: str, seeds: int | None, episodes: int | None, overrides: li
             if seeds is not None:
                 if seeds < 1:
                     raise ConfigError(f"--seeds = {seeds} is invalid: allowed a positive int")
-                cfg = cfg.replace(seeds=tuple(range(seeds)))
+                cfg = cfg.replace(seeds=tuple(range(first_seed, first_seed + seeds)))
+            elif first_seed:
+                cfg = cfg.replace(seeds=tuple(first_seed + s for s in cfg.seeds))
             if episodes is not None:
                 cfg = cfg.replace(protocol=cfg.protocol.replace(episodes=episodes))
             runs.append((label, presets.apply_overrides(cfg, overrides)))
@@ -73,9 +77,12 @@ def _print_table(label: str, result: dict) -> None:
         )
 
 
-def _train_preset(p, runs, out: str, resume: bool, progress: bool, checkpoint_every: int) -> dict:
+def _train_preset(
+    p, runs, out: str, resume: bool, progress: bool, checkpoint_every: int, checkpoint: bool = True, devices=None
+) -> dict:
     from cohac_jax import protocol
     from cohac_jax.checkpoint import CheckpointError
+    from cohac_jax.config import ConfigError
     from cohac_jax.results import atomic_write_json
 
     os.makedirs(out, exist_ok=True)
@@ -87,9 +94,15 @@ def _train_preset(p, runs, out: str, resume: bool, progress: bool, checkpoint_ev
     for label, cfg in runs:
         try:
             results[label] = protocol.run(
-                cfg, out=os.path.join(out, label), resume=resume, progress=progress, checkpoint_every=checkpoint_every
+                cfg,
+                out=os.path.join(out, label),
+                resume=resume,
+                progress=progress,
+                checkpoint_every=checkpoint_every,
+                checkpoint=checkpoint,
+                devices=devices,
             )
-        except (protocol.RunDirError, CheckpointError) as e:
+        except (protocol.RunDirError, CheckpointError, ConfigError) as e:
             _fail(str(e))
         _print_table(label, results[label])
     return results
@@ -99,17 +112,22 @@ def _train_preset(p, runs, out: str, resume: bool, progress: bool, checkpoint_ev
 def train(
     preset: Annotated[str, typer.Option("--preset", "-p", help="preset name (see `cohac presets`) or a .toml file")],
     seeds: Annotated[int | None, typer.Option(help="number of seeds (0..N-1), batched in one program")] = None,
+    first_seed: Annotated[
+        int, typer.Option(min=0, help="shift the seeds to start here (disjoint shares of runs per host)")
+    ] = 0,
     episodes: Annotated[int | None, typer.Option(help="training episodes (overrides the preset)")] = None,
     out: Annotated[str | None, typer.Option(help="results directory (default runs/<preset>)")] = None,
     resume: Annotated[bool, typer.Option(help="continue from the newest valid checkpoint in --out")] = False,
     set_: Annotated[list[str] | None, typer.Option("--set", help="override SECTION.FIELD=VALUE (repeatable)")] = None,
     agent: Annotated[list[str] | None, typer.Option(help="only these agents/variants of the preset")] = None,
     checkpoint_every: Annotated[int, typer.Option(min=1, help="checkpoint every N chunks")] = 1,
+    checkpoint: Annotated[bool, typer.Option(help="write checkpoints (--no-checkpoint: tables only)")] = True,
+    devices: Annotated[int | None, typer.Option(help="local devices to shard the runs over (default all)")] = None,
     progress: Annotated[bool, typer.Option(help="show a progress bar")] = True,
 ) -> None:
     """Train every agent of a preset; results, checkpoints and a summary go to --out/<agent>/."""
-    p, runs = _resolve(preset, seeds, episodes, set_ or [], agent or [])
-    _train_preset(p, runs, out or os.path.join("runs", p.name), resume, progress, checkpoint_every)
+    p, runs = _resolve(preset, seeds, episodes, set_ or [], agent or [], first_seed)
+    _train_preset(p, runs, out or os.path.join("runs", p.name), resume, progress, checkpoint_every, checkpoint, devices)
 
 
 @app.command()
@@ -177,6 +195,65 @@ def _sweep_parallel(names: list[str], out: str, seeds: int | None, resume: bool,
             time.sleep(0.5)
     if failed:
         _fail(f"presets failed: {failed} (their output is above; finished presets are intact)")
+
+
+@app.command("search")
+def search_cmd(
+    preset: Annotated[str, typer.Option("--preset", "-p", help="preset name (see `cohac presets`) or a .toml file")],
+    space: Annotated[
+        list[str], typer.Option("--space", help="SECTION.FIELD=LO:HI[:log], a population field (repeatable)")
+    ],
+    agent: Annotated[str | None, typer.Option(help="the preset's agent/variant to tune (default: its first)")] = None,
+    objective: Annotated[str, typer.Option(help="final_success | auc | matched_accuracy")] = "final_success",
+    trials: Annotated[int, typer.Option(min=1, help="size of the study: trials finished, all workers together")] = 20,
+    batch_size: Annotated[int, typer.Option(min=1, help="trials trained at once as one population")] = 8,
+    seeds: Annotated[int, typer.Option(min=1, help="seeds per trial (0..N-1)")] = 2,
+    storage: Annotated[
+        str | None, typer.Option(help="Optuna RDB URL (sqlite:///x.db, postgresql://...): resumable, shared")
+    ] = None,
+    study_name: Annotated[str | None, typer.Option(help="study name (default <preset>-<agent>-<objective>)")] = None,
+    direction: Annotated[str, typer.Option(help="maximize | minimize")] = "maximize",
+    sampler_seed: Annotated[int | None, typer.Option(help="seed of the TPE sampler")] = None,
+    set_: Annotated[list[str] | None, typer.Option("--set", help="override SECTION.FIELD=VALUE (repeatable)")] = None,
+    smoke: Annotated[bool, typer.Option(help="the preset's CPU-sized smoke variant")] = False,
+    out: Annotated[str | None, typer.Option(help="folder for each batch's tables and trials.csv")] = None,
+    progress: Annotated[bool, typer.Option(help="a line per batch and a training bar")] = True,
+    top: Annotated[int, typer.Option(min=1, help="rows of the printed table")] = 10,
+) -> None:
+    """Tune population fields of one preset agent with Optuna; each batch of trials is one compiled population.
+
+    Several workers (one machine or many) join one study with the same --storage and --study-name; the same
+    command after a kill finishes the remainder."""
+    from cohac_jax.config import ConfigError
+    from cohac_jax.search import parse_space_args, report, search
+
+    name = preset + "-smoke" if smoke and not preset.endswith(("-smoke", ".toml")) else preset
+    p, runs = _resolve(name, seeds, None, set_ or [], [agent] if agent else [])
+    label, cfg = runs[0]
+    if agent is None and len(p.runs) > 1:
+        typer.echo(f"tuning agent '{label}' (first of {', '.join(lbl for lbl, _ in p.runs)}; --agent to choose)")
+    try:
+        parsed = parse_space_args(space)
+        study = search(
+            cfg,
+            parsed,
+            objective=objective,
+            n_trials=trials,
+            batch_size=batch_size,
+            seeds=cfg.seeds,
+            storage=storage,
+            study_name=study_name or f"{p.name}-{label}-{objective}",
+            direction=direction,
+            sampler_seed=sampler_seed,
+            progress=progress,
+            out=out,
+        )
+    except ConfigError as e:
+        _fail(str(e))
+    text, ok = report(study, list(parsed), top)
+    typer.echo(text)
+    if not ok:
+        raise typer.Exit(1)
 
 
 @app.command()

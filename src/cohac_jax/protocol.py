@@ -315,7 +315,13 @@ def run_hypers(cfg: ExperimentConfig) -> tuple[H.HacHyper, D.DetectorHyper]:
 def init_state(agent: Agent, cfg: ExperimentConfig) -> TrainState:
     """Every run's initial state: networks from its seed, hyper-parameters from its setting."""
     hac_hp, det_hp = run_hypers(cfg)
+    return _init_runs(agent, jnp.asarray(cfg.run_seeds), hac_hp, det_hp)
 
+
+# jit (compiled once per agent and run count): every leaf gets its own buffer (eager vmap can alias equal
+# leaves, which donation rejects)
+@partial(jax.jit, static_argnums=(0,))
+def _init_runs(agent: Agent, seeds: jax.Array, hac_hp: H.HacHyper, det_hp: D.DetectorHyper) -> TrainState:
     def one(seed, hac_hp, det_hp):
         state = agent.init(jax.random.PRNGKey(seed))
         state = state.replace(agent=state.agent.replace(hp=hac_hp))
@@ -323,8 +329,7 @@ def init_state(agent: Agent, cfg: ExperimentConfig) -> TrainState:
             state = state.replace(tracker=state.tracker.replace(hp=det_hp))
         return state
 
-    # jit: every leaf gets its own buffer (eager vmap can alias equal leaves, which donation rejects)
-    return jax.jit(jax.vmap(one))(jnp.asarray(cfg.run_seeds), hac_hp, det_hp)
+    return jax.vmap(one)(seeds, hac_hp, det_hp)
 
 
 def runs_sharding(runs: int, devices: int | None = None) -> jax.sharding.NamedSharding | None:

@@ -1,0 +1,74 @@
+"""A markdown table of every results directory under DIR (e.g. the output of experiments/gpu_runs.py).
+
+    python experiments/report_runs.py DIR [--json FILE]
+
+Per agent: training episodes its tables hold, last test phase (after how many episodes), success mean
+with 95% t-interval and per mode, the best phase's mean, detector matched accuracy and modules used.
+Works on runs stopped before their end (no summary.json): everything is computed from the tables.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+from cohac_jax import results as R
+
+
+def rows(root: str) -> list[dict]:
+    out = []
+    for dirpath, _, files in sorted(os.walk(root)):
+        if "config.json" not in files or "tests.csv" not in files:
+            continue
+        d = R.load(dirpath)
+        cfg, tests, train, windows = d["config"], d["tests"], d["train"], d["windows"]
+        n_modes = {"stationary": 1, "torque_sign": 2, "mass": 3}[cfg["env"]["modes"]]
+        s = R.summarize_frames(tests, train, windows, n_modes=n_modes)
+        out.append(
+            {
+                "dir": os.path.relpath(dirpath, root),
+                "agent": cfg["agent"],
+                "seeds": len(cfg["seeds"]),
+                "episodes_done": int(train["episode"].max()) + 1 if len(train) else 0,
+                "episodes_planned": cfg["protocol"]["episodes"],
+                **s,
+            }
+        )
+    return out
+
+
+def table(rs: list[dict]) -> str:
+    head = (
+        "| run | agent | episodes | last test after | success (95% CI) | per mode | best phase | matched acc "
+        "| modules used |"
+    )
+    lines = [head, "|" + "---|" * 9]
+    for r in rs:
+        fs = r.get("final_success")
+        per_mode = r.get("final_success_per_mode", {})
+        pm = " / ".join(f"{v['mean']:.2f}" for _, v in sorted(per_mode.items(), key=lambda kv: int(kv[0])))
+        acc = r.get("detector_matched_accuracy", {}).get("mean")
+        lines.append(
+            f"| {r['dir']} | {r['agent']} | {r['episodes_done']}/{r['episodes_planned']} | "
+            f"{r.get('final_after_episodes', '-')} | "
+            + (f"{fs['mean']:.3f} +- {fs['ci95']:.3f}" if fs else "-")
+            + f" | {pm or '-'} | {r.get('best_success', float('nan')):.3f} | "
+            + (f"{acc:.3f}" if acc is not None else "-")
+            + f" | {r.get('modules_used', '-')} |"
+        )
+    return "\n".join(lines)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("root")
+    ap.add_argument("--json", default=None)
+    a = ap.parse_args()
+    rs = rows(a.root)
+    print(table(rs))
+    if a.json:
+        R.atomic_write_json(a.json, rs)
+
+
+if __name__ == "__main__":
+    main()

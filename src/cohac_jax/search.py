@@ -1,0 +1,644 @@
+"""Hyper-parameter search (issue 7): Optuna's ask/tell driving populations.
+
+Each batch of `batch_size` asked trials trains as ONE population (`protocol.run` with `population=` the
+trials' params): settings x seeds in one compiled program, so a batch costs about one run on a GPU and every
+batch after the first reuses the compiled program. Each setting's objective is told to its trial.
+
+    import cohac_jax
+    base = cohac_jax.presets.get("quick").runs[0][1]                       # the cohac config
+    study = cohac_jax.search(base, {"detector.phi": (0.05, 0.5), "detector.alpha": (0.005, 0.1, "log")},
+                             objective="matched_accuracy", n_trials=32, batch_size=8,
+                             storage="sqlite:///tune.db", study_name="phi-alpha")
+    study.best_trial.params
+
+Workers and resuming. With an RDB `storage` (`sqlite:///file.db` on one machine, `postgresql://...` across
+machines) the study is loaded if it exists, and `n_trials` is the size of the study: a worker asks trials
+until the study holds `n_trials` finished ones (COMPLETE or FAIL), so the same command after a kill finishes
+the remainder, and several workers started with the same storage and study name share the work. Trials are
+numbered by the storage in creation order; a worker keeps only trials numbered below `n_trials` (one it got
+past that, because another worker took the last slots at the same moment, goes back to the queue as WAITING),
+so a study never holds more than `n_trials` finished trials.
+
+A worker records its identity (host, process) and a heartbeat on each trial it runs. A RUNNING trial whose
+worker is gone (same host: its process is dead; any host: no heartbeat for `stale_after_s`) goes back to
+WAITING with its params, so the next worker reruns that very trial (same number, same params) rather than
+losing it; after `max_requeues` such interruptions it is marked FAIL instead. A worker with nothing left to
+ask waits for the other workers' running trials, and picks up any that go back to the queue.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import socket
+import sys
+import threading
+import time
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optuna
+from optuna.distributions import BaseDistribution, CategoricalDistribution, FloatDistribution, IntDistribution
+from optuna.trial import TrialState
+
+from cohac_jax import protocol
+from cohac_jax.api import Results
+from cohac_jax.config import ConfigError
+from cohac_jax.protocol import POPULATION_FIELDS, ExperimentConfig
+
+OBJECTIVES = ("final_success", "auc", "matched_accuracy")
+_DETECTOR_OBJECTIVES = ("matched_accuracy",)
+
+# system attrs of a trial (not shown in trials_dataframe's user attrs)
+_WORKER, _HEARTBEAT, _REQUEUES = "cohac:worker", "cohac:heartbeat", "cohac:requeues"
+# user attrs of the study: what its trials measured, so a worker with other settings cannot join it
+_STUDY_KEYS = ("cohac:objective", "cohac:config")
+
+Objective = str | Callable[[Results], float]
+
+
+# ----------------------------------------------------------------------------------------------
+# The search space and the objective: checked on the host before anything compiles
+# ----------------------------------------------------------------------------------------------
+def parse_space(base: ExperimentConfig, space: Mapping[str, Any]) -> dict[str, BaseDistribution]:
+    """`space` -> {POPULATION_FIELDS name: optuna distribution}, validated against `base`.
+
+    Values: an optuna `FloatDistribution` / `IntDistribution` / `CategoricalDistribution` (of numbers), or
+    shorthand tuples `(lo, hi)` (uniform) and `(lo, hi, "log")`, which give an IntDistribution for an int
+    field (e.g. detector.warmup_windows). Raises ConfigError for unknown or shape-changing names, malformed
+    ranges, bounds the config rejects, and detector fields of an agent without a detector."""
+    from cohac_jax.presets import SECTIONS
+
+    if not isinstance(space, Mapping) or not space:
+        raise ConfigError(
+            f"search space = {space!r} is invalid: allowed a non-empty dict over {list(POPULATION_FIELDS)}"
+        )
+    known = {f"{s}.{f}" for s, cls in SECTIONS.items() for f in cls.__dataclass_fields__}
+    has_detector = protocol.build_agent(base).detector is not None
+    out: dict[str, BaseDistribution] = {}
+    for name, spec in space.items():
+        if name not in POPULATION_FIELDS:
+            why = (
+                "it changes shapes or the program (set it with --set / config.replace and search it in separate "
+                "studies)"
+                if name in known
+                else "unknown field"
+            )
+            raise ConfigError(f"search space: {name!r} cannot be searched ({why}); allowed: {list(POPULATION_FIELDS)}")
+        if name.startswith("detector.") and not has_detector:
+            raise ConfigError(f"search space: {name!r} has no effect: agent {base.agent!r} has no detector")
+        section, field = name.split(".", 1)
+        current = getattr(getattr(base, section), field)
+        dist = _distribution(name, spec, isinstance(current, int) and not isinstance(current, bool))
+        values = dist.choices if isinstance(dist, CategoricalDistribution) else (dist.low, dist.high)
+        for v in values:
+            try:
+                base.replace(population=({name: v},))
+            except ConfigError as e:
+                raise ConfigError(f"search space: {name!r} bound {v!r} is invalid for this config: {e}") from None
+        out[name] = dist
+    return out
+
+
+def _distribution(name: str, spec: Any, integer: bool) -> BaseDistribution:
+    if isinstance(spec, FloatDistribution) and integer:
+        raise ConfigError(f"search space: {name!r} is an int field: use an IntDistribution or int bounds")
+    if isinstance(spec, (FloatDistribution, IntDistribution)):
+        return spec
+    if isinstance(spec, CategoricalDistribution):
+        if not all(_is_number(c) and (not integer or isinstance(c, int)) for c in spec.choices):
+            kind = "ints" if integer else "numbers"
+            raise ConfigError(f"search space: {name!r} choices {spec.choices!r} must all be {kind}")
+        return spec
+    if isinstance(spec, BaseDistribution):
+        raise ConfigError(
+            f"search space: {name!r}: {type(spec).__name__} is not supported (FloatDistribution, "
+            "CategoricalDistribution of numbers, or (lo, hi[, 'log']))"
+        )
+    ok = isinstance(spec, (tuple, list)) and len(spec) in (2, 3) and all(_is_number(v) for v in spec[:2])
+    if ok and len(spec) == 3 and spec[2] != "log":
+        ok = False
+    if not ok:
+        raise ConfigError(
+            f"search space: {name!r} = {spec!r} is invalid: allowed (lo, hi), (lo, hi, 'log') or a distribution"
+        )
+    lo, hi, log = float(spec[0]), float(spec[1]), len(spec) == 3
+    if not lo < hi:
+        raise ConfigError(f"search space: {name!r} = {spec!r} is invalid: needs lo < hi")
+    if log and lo <= 0:
+        raise ConfigError(f"search space: {name!r} = {spec!r} is invalid: a log range needs lo > 0")
+    if integer:
+        if lo != int(lo) or hi != int(hi):
+            raise ConfigError(f"search space: {name!r} = {spec!r} is invalid: an int field needs int bounds")
+        return IntDistribution(int(lo), int(hi), log=log)
+    return FloatDistribution(lo, hi, log=log)
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def objective_fn(base: ExperimentConfig, objective: Objective) -> tuple[str, Callable[[Results], tuple[float, list]]]:
+    """(name, fn) with fn(one setting's Results) -> (value, per-seed values); ConfigError if `base` cannot
+    produce that objective (no test phase, no detector)."""
+    if callable(objective):
+        name = getattr(objective, "__qualname__", repr(objective))
+        return name, lambda r: (float(objective(r)), [])
+    if objective not in OBJECTIVES:
+        raise ConfigError(f"objective = {objective!r} is invalid: allowed one of {list(OBJECTIVES)} or a callable")
+    if objective in _DETECTOR_OBJECTIVES and protocol.build_agent(base).detector is None:
+        raise ConfigError(f"objective {objective!r} needs a detector; agent {base.agent!r} has none")
+    if objective in ("final_success", "auc") and base.protocol.test_episodes_per_mode == 0:
+        raise ConfigError(f"objective {objective!r} needs test phases; protocol.test_episodes_per_mode is 0")
+    return objective, {"final_success": _final_success, "auc": _auc, "matched_accuracy": _matched}[objective]
+
+
+def _final_success(r: Results) -> tuple[float, list]:
+    s = r.summary.get("final_success")
+    return (float(s["mean"]), list(s["per_seed"])) if s else (math.nan, [])
+
+
+def _auc(r: Results) -> tuple[float, list]:
+    """Mean over test phases of the mean test success (over modes and episodes), per seed then averaged."""
+    if not len(r.tests):
+        return math.nan, []
+    per_run = r.tests.groupby(["run", "phase"])["success"].mean().groupby("run").mean()
+    return float(per_run.mean()), [round(float(v), 4) for v in per_run]
+
+
+def _matched(r: Results) -> tuple[float, list]:
+    s = r.summary.get("detector_matched_accuracy")
+    return (float(s["mean"]), list(s["per_seed"])) if s else (math.nan, [])
+
+
+# ----------------------------------------------------------------------------------------------
+# Workers: who runs a trial, and whether it is still alive
+# ----------------------------------------------------------------------------------------------
+def _read(path: str) -> str | None:
+    try:
+        with open(path) as f:
+            return f.read().strip()
+    except OSError:
+        return None
+
+
+def _proc_start(pid: int) -> tuple[str, str] | None:
+    """(state, start time in clock ticks) of a Linux process, None if there is no such process."""
+    stat = _read(f"/proc/{pid}/stat")
+    if stat is None:
+        return None
+    fields = stat[stat.rfind(")") + 2 :].split()  # the command name may hold spaces and parentheses
+    return fields[0], fields[19]
+
+
+def _host_key() -> str | None:
+    """Processes with the same key see each other's pids (same host, boot and pid namespace); None off Linux."""
+    boot = _read("/proc/sys/kernel/random/boot_id")
+    try:
+        ns = os.readlink("/proc/self/ns/pid")
+    except OSError:
+        ns = None
+    return f"{socket.gethostname()}|{boot}|{ns}" if boot and ns else None
+
+
+def _me() -> dict[str, Any]:
+    p = _proc_start(os.getpid())
+    return {"host": _host_key() or socket.gethostname(), "pid": os.getpid(), "start": p[1] if p else None}
+
+
+def _dead(worker: Mapping[str, Any] | None, host: str | None) -> bool:
+    """True only when the worker provably died: same host key and its process is gone, a zombie or reused."""
+    if not worker or host is None or worker.get("host") != host or worker.get("start") is None:
+        return False
+    p = _proc_start(int(worker["pid"]))
+    return p is None or p[0] in ("Z", "X") or p[1] != worker["start"]
+
+
+def _last_alive(t: optuna.trial.FrozenTrial) -> float:
+    hb = t.system_attrs.get(_HEARTBEAT)
+    if hb is not None:
+        return float(hb)
+    # no heartbeat yet: the worker asked it moments ago (or is not a cohac worker); datetime_start is local time
+    return t.datetime_start.timestamp() if t.datetime_start else time.time()
+
+
+def requeue_stale(study: optuna.Study, stale_after_s: float, max_requeues: int = 2) -> list[int]:
+    """Send RUNNING trials whose worker is gone back to WAITING (same params, rerun by the next ask), or to
+    FAIL once they were interrupted `max_requeues` times. Returns the numbers of the trials it changed."""
+    storage, host, now, changed = study._storage, _host_key(), time.time(), []
+    for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
+        if not (_dead(t.system_attrs.get(_WORKER), host) or now - _last_alive(t) > stale_after_s):
+            continue
+        # look again just before acting: another worker may have requeued it and a third taken it since
+        fresh = storage.get_trial(t._trial_id)
+        if fresh.state != TrialState.RUNNING or fresh.datetime_start != t.datetime_start:
+            continue
+        try:
+            n = int(t.system_attrs.get(_REQUEUES, 0)) + 1
+            if n > max_requeues:
+                storage.set_trial_user_attr(t._trial_id, "fail_reason", f"its worker stopped {n} times")
+                storage.set_trial_state_values(t._trial_id, TrialState.FAIL)
+            else:
+                _give_back(storage, t._trial_id, requeues=n)
+            changed.append(t.number)
+        except optuna.exceptions.UpdateFinishedTrialError:
+            pass  # its worker told it after all
+    return changed
+
+
+def _give_back(storage: Any, trial_id: int, requeues: int | None = None) -> None:
+    """RUNNING -> WAITING. Worker and heartbeat are cleared first so that nobody takes the trial for stale
+    between a later ask and its new worker's first heartbeat."""
+    storage.set_trial_system_attr(trial_id, _WORKER, None)
+    storage.set_trial_system_attr(trial_id, _HEARTBEAT, None)
+    if requeues is not None:
+        storage.set_trial_system_attr(trial_id, _REQUEUES, requeues)
+    storage.set_trial_state_values(trial_id, TrialState.WAITING)
+
+
+class _Heartbeat:
+    """A daemon thread stamping the batch's trials every `every` seconds (the compiled program releases the
+    GIL, so it keeps beating while XLA runs)."""
+
+    def __init__(self, storage: Any, trial_ids: list[int], every: float):
+        self.storage, self.ids, self.every = storage, trial_ids, every
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True, name="cohac-search-heartbeat")
+
+    def beat(self) -> None:
+        for tid in self.ids:
+            try:
+                self.storage.set_trial_system_attr(tid, _HEARTBEAT, time.time())
+            except Exception:  # a finished trial or a storage hiccup: the next beat tries again
+                pass
+
+    def _run(self) -> None:
+        while not self.stop.wait(self.every):
+            self.beat()
+
+    def __enter__(self) -> _Heartbeat:
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.stop.set()
+        self.thread.join()
+
+
+# ----------------------------------------------------------------------------------------------
+# The study
+# ----------------------------------------------------------------------------------------------
+def open_study(
+    storage: str | optuna.storages.BaseStorage | None,
+    study_name: str | None,
+    direction: str,
+    sampler_seed: int | None = None,
+) -> optuna.Study:
+    """Create or load (`load_if_exists`) the study. A `sqlite:///` URL gets a long busy timeout, since
+    several workers write to the file."""
+    if isinstance(storage, str):
+        kwargs = {"connect_args": {"timeout": 120}} if storage.startswith("sqlite") else {}
+        path = storage[len("sqlite:///") :] if storage.startswith("sqlite:///") else ""
+        if path and path != ":memory:":
+            os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+        for attempt in range(4):
+            try:
+                storage = optuna.storages.RDBStorage(storage, engine_kwargs=kwargs)
+                break
+            except Exception as e:  # a bad URL, a missing driver, an unreachable server: before anything compiles
+                # workers started together on a fresh database race to create its tables (table exists,
+                # alembic version row taken): the loser retries and finds them made
+                from sqlalchemy.exc import DBAPIError
+
+                if attempt == 3 or not isinstance(e, DBAPIError):
+                    raise ConfigError(f"storage {storage!r} cannot be opened: {type(e).__name__}: {e}") from None
+                time.sleep(1.0 + attempt)
+    study = optuna.create_study(
+        storage=storage,
+        study_name=study_name,
+        direction=direction,
+        sampler=_sampler(sampler_seed, 0),
+        load_if_exists=True,
+    )
+    if study.direction.name.lower() != direction:
+        raise ConfigError(
+            f"study {study.study_name!r} exists with direction {study.direction.name.lower()}, not {direction}"
+        )
+    return study
+
+
+def _sampler(seed: int | None, number: int) -> optuna.samplers.BaseSampler:
+    # constant_liar: trials still running (this batch's, other workers') count as bad, so one batch spreads
+    # out instead of asking the same point batch_size times. A given seed is mixed with the trial number:
+    # workers sharing one seed must not draw the same start-up points.
+    s = None if seed is None else (seed * 1_000_003 + number) % 2**32
+    return optuna.samplers.TPESampler(seed=s, constant_liar=True)
+
+
+def _claim_study(study: optuna.Study, objective: str, base: ExperimentConfig) -> None:
+    """Record (or check) what the study measures: every worker of a study must train the same experiment."""
+    from cohac_jax.checkpoint import fingerprint
+
+    mine = {"cohac:objective": objective, "cohac:config": fingerprint(base.to_dict())}
+    have = study.user_attrs
+    for key in _STUDY_KEYS:
+        if key in have and have[key] != mine[key]:
+            what = "objective" if key == "cohac:objective" else "base config (preset, --set, seeds)"
+            raise ConfigError(
+                f"study {study.study_name!r} was created with another {what} ({have[key]!r}, here {mine[key]!r}); "
+                "use another --study-name"
+            )
+    for key in _STUDY_KEYS:
+        if key not in have:
+            study.set_user_attr(key, mine[key])
+
+
+def _finished(study: optuna.Study) -> tuple[int, int]:
+    trials = study.get_trials(deepcopy=False)
+    return sum(t.state.is_finished() for t in trials), sum(t.state == TrialState.RUNNING for t in trials)
+
+
+# ----------------------------------------------------------------------------------------------
+# A batch: one population
+# ----------------------------------------------------------------------------------------------
+def _bad_runs(state: Any, runs: int) -> list[str | None]:
+    """Per run: the first floating leaf of the final state holding NaN or inf (None: all finite). Reduced on
+    the device, so only `runs` booleans per leaf come back."""
+    out: list[str | None] = [None] * runs
+    for path, x in jax.tree_util.tree_leaves_with_path(state):
+        if not (hasattr(x, "dtype") and jnp.issubdtype(x.dtype, jnp.floating)) or x.ndim == 0 or x.shape[0] != runs:
+            continue
+        ok = np.asarray(jnp.isfinite(x).reshape(runs, -1).all(axis=1))
+        for r in np.flatnonzero(~ok):
+            out[r] = out[r] or "state" + jax.tree_util.keystr(path)
+    return out
+
+
+def _nonfinite_tables(r: Results) -> str | None:
+    for table in ("train", "windows", "tests"):
+        df = getattr(r, table)
+        if not len(df):
+            continue
+        num = df.select_dtypes("floating")
+        bad = [c for c in num if not np.isfinite(num[c].to_numpy()).all()]
+        if bad:
+            return f"{table}.{bad[0]}"
+    return None
+
+
+def _write_batch(out: str, numbers: list[int], cfg: ExperimentConfig, r: dict) -> str:
+    """The batch's tables as a results directory (`cohac_jax.load` reads it), named after its trials."""
+    from cohac_jax.results import atomic_write_json, atomic_write_text
+
+    name = "trials-" + "-".join(str(n) for n in numbers)
+    d, k = os.path.join(out, name), 1
+    while os.path.exists(d):  # a requeued trial's second attempt keeps the first one's tables
+        k += 1
+        d = os.path.join(out, f"{name}.attempt{k}")
+    os.makedirs(d)
+    atomic_write_json(os.path.join(d, "config.json"), cfg.to_dict())
+    for t in ("tests", "train", "windows"):
+        atomic_write_text(os.path.join(d, f"{t}.csv"), r[t].to_csv(index=False))
+    atomic_write_json(os.path.join(d, "summary.json"), r["summary"])
+    return d
+
+
+def _run_batch(
+    study: optuna.Study,
+    trials: list[optuna.Trial],
+    base: ExperimentConfig,
+    space: dict[str, BaseDistribution],
+    objective: tuple[str, Callable],
+    batch_size: int,
+    heartbeat_s: float,
+    progress: bool,
+    out: str | None,
+) -> None:
+    t0 = time.time()
+    params = [{k: _native(space[k], t.params[k]) for k in space} for t in trials]
+    # pad a short last batch with copies: every batch then has one shape and reuses one compiled program
+    population = tuple(params + [params[-1]] * (batch_size - len(params)))
+    cfg = base.replace(population=population)
+    numbers = [t.number for t in trials]
+    hb = _Heartbeat(study._storage, [t._trial_id for t in trials], heartbeat_s)
+    hb.beat()
+    try:
+        with hb:
+            # the training bar only on a terminal: logs get the one line per batch
+            r = protocol.run(cfg, progress=progress and sys.stderr.isatty(), check_divergence=False)
+            # NaN anywhere in a run's final state (e.g. the detector's lambda) fails its setting too
+            bad_state = _bad_runs(r["state"], cfg.runs)
+            del r["state"]  # the next batch allocates its own: don't hold two
+    except Exception as e:  # a batch that raises fails its trials; the search goes on
+        reason = f"{type(e).__name__}: {e}"[:500]
+        for t in trials:
+            _tell(study, t, None, {"fail_reason": reason, "seeds": list(base.seeds)})
+        _log(progress, f"trials {numbers}: FAIL ({reason}) [{time.time() - t0:.1f} s]")
+        return
+    except BaseException:  # interrupted (Ctrl-C, SystemExit): the trials go back to the queue at once
+        for t in trials:
+            try:
+                _give_back(study._storage, t._trial_id)
+            except Exception:
+                pass
+        raise
+    wall = time.time() - t0
+    res = Results(cfg, r["tests"], r["train"], r["windows"], r["summary"])
+    where = _write_batch(out, numbers, cfg, r) if out else None
+    name, fn = objective
+    n_seeds, shown = len(base.seeds), []
+    for k, t in enumerate(trials):
+        attrs: dict[str, Any] = {"seeds": list(base.seeds), "batch": numbers, "batch_wall_s": round(wall, 2)}
+        if where:
+            attrs["results_dir"] = where
+        part = res.setting(k)
+        reason = _nonfinite_tables(part) or next((b for b in bad_state[k * n_seeds : (k + 1) * n_seeds] if b), None)
+        value = math.nan
+        if reason is None:
+            try:
+                value, per_seed = fn(part)
+                attrs["per_seed"] = per_seed
+            except Exception as e:  # a user objective that raises fails its trial only
+                reason = f"objective raised {type(e).__name__}: {e}"[:500]
+        if reason is None and not math.isfinite(value):
+            reason = f"objective {name} is {value}"
+        if reason is not None:
+            attrs["fail_reason"] = f"non-finite {reason}" if not reason.startswith("objective") else reason
+        _tell(study, t, None if reason else value, attrs)
+        shown.append("FAIL" if reason else f"{value:.3f}")
+    _log(progress, f"trials {numbers}: {', '.join(shown)} [{wall:.1f} s]")
+
+
+def _native(dist: BaseDistribution, v: Any) -> int | float:
+    """A param as the config field wants it (an int field gets an int)."""
+    if isinstance(dist, IntDistribution) or (isinstance(dist, CategoricalDistribution) and isinstance(v, int)):
+        return int(v)
+    return float(v)
+
+
+def _tell(study: optuna.Study, trial: optuna.Trial, value: float | None, attrs: dict[str, Any]) -> None:
+    try:
+        for k, v in attrs.items():
+            trial.set_user_attr(k, v)
+        if value is None:
+            study.tell(trial, state=TrialState.FAIL, skip_if_finished=True)
+        else:
+            study.tell(trial, value, skip_if_finished=True)
+    except optuna.exceptions.UpdateFinishedTrialError:
+        pass  # another worker took it for stale and finished it: its result stands
+
+
+def _log(progress: bool, msg: str) -> None:
+    if progress:
+        print(msg, flush=True)
+
+
+def _ask(
+    study: optuna.Study, k: int, n_trials: int, space: dict[str, BaseDistribution], sampler_seed: int | None
+) -> list[optuna.Trial]:
+    """Up to k trials numbered below n_trials, each with its params suggested and this worker stamped on it."""
+    me, trials = _me(), []
+    for _ in range(k):
+        t = study.ask()
+        if t.number >= n_trials:  # another worker took the last slots since we counted
+            _give_back(study._storage, t._trial_id)
+            break
+        study._storage.set_trial_system_attr(t._trial_id, _WORKER, me)
+        study._storage.set_trial_system_attr(t._trial_id, _HEARTBEAT, time.time())
+        if sampler_seed is not None:
+            study.sampler = _sampler(sampler_seed, t.number)
+        for name, dist in space.items():  # a requeued trial keeps the params it had (optuna returns them)
+            if isinstance(dist, CategoricalDistribution):
+                t.suggest_categorical(name, dist.choices)
+            elif isinstance(dist, IntDistribution):
+                t.suggest_int(name, dist.low, dist.high, step=dist.step, log=dist.log)
+            else:
+                t.suggest_float(name, dist.low, dist.high, step=dist.step, log=dist.log)
+        trials.append(t)
+    return trials
+
+
+def search(
+    base: ExperimentConfig,
+    space: Mapping[str, Any],
+    objective: Objective = "final_success",
+    n_trials: int = 20,
+    batch_size: int = 8,
+    seeds: tuple[int, ...] | list[int] = (0, 1),
+    storage: str | optuna.storages.BaseStorage | None = None,
+    study_name: str | None = None,
+    direction: str = "maximize",
+    sampler_seed: int | None = None,
+    progress: bool = False,
+    out: str | None = None,
+    *,
+    heartbeat_s: float = 30.0,
+    stale_after_s: float = 300.0,
+    max_requeues: int = 2,
+) -> optuna.Study:
+    """Search `space` around `base` with Optuna (TPE), `batch_size` trials at a time as one population.
+
+    base: the experiment (agent, env, protocol, every field not searched); its seeds and population are
+        replaced by `seeds` and each batch's trials.
+    space: {POPULATION_FIELDS name: FloatDistribution | CategoricalDistribution | (lo, hi) | (lo, hi, "log")},
+        e.g. {"detector.phi": (0.05, 0.5), "hac.actor_lr": (1e-4, 1e-2, "log")}.
+    objective: "final_success" (final test phase's mean success), "auc" (mean over test phases of the mean
+        test success), "matched_accuracy" (detector matched mode accuracy, detector agents only), or a callable
+        taking one setting's `Results` (state None) and returning a float.
+    n_trials: the size of the study: ask until it holds this many finished (COMPLETE or FAIL) trials,
+        counting trials of earlier runs and other workers of the same stored study.
+    batch_size: trials per population (a short last batch is padded with copies, so all batches share one
+        compiled program).
+    storage: None (in memory, not resumable), an Optuna RDB URL such as "sqlite:///search.db" or
+        "postgresql://user:pw@host/db", or an optuna storage object. With a URL, give a `study_name`.
+    direction: "maximize" or "minimize". sampler_seed: reproducible sampling (mixed with each trial number).
+    progress: print a line per batch (and the training bar). out: a folder for each batch's tables (one
+        results directory per batch, readable by `cohac_jax.load`).
+    heartbeat_s / stale_after_s / max_requeues: how often a worker stamps its running trials, after how long
+        without a stamp a trial counts as abandoned (then it is rerun), and how often before it fails instead.
+
+    A setting whose runs hold NaN or inf anywhere (train/window/test tables, final state) or whose objective
+    is not finite is told FAIL with `fail_reason`; a batch that raises fails its trials; the search goes on.
+    Each trial's user attrs: seeds, per_seed (built-in objectives), batch (trial numbers trained together),
+    batch_wall_s, results_dir (with `out`), fail_reason. Every argument is checked (ConfigError) before
+    anything compiles. Returns the study (`study.best_trial`, `study.trials_dataframe()`).
+    """
+    if not isinstance(base, ExperimentConfig):
+        raise ConfigError(f"base = {type(base).__name__} is invalid: allowed an ExperimentConfig")
+    for nm, v in (("n_trials", n_trials), ("batch_size", batch_size), ("max_requeues", max_requeues)):
+        if not isinstance(v, int) or isinstance(v, bool) or v < (0 if nm == "max_requeues" else 1):
+            raise ConfigError(f"{nm} = {v!r} is invalid: allowed a positive int")
+    if direction not in ("maximize", "minimize"):
+        raise ConfigError(f"direction = {direction!r} is invalid: allowed 'maximize' or 'minimize'")
+    if not (heartbeat_s > 0 and stale_after_s > heartbeat_s):
+        raise ConfigError(f"heartbeat_s = {heartbeat_s}, stale_after_s = {stale_after_s}: need 0 < heartbeat < stale")
+    base = base.replace(seeds=tuple(seeds), population=())
+    parsed = parse_space(base, space)
+    obj = objective_fn(base, objective)
+    if isinstance(storage, str) and study_name is None:
+        raise ConfigError("a stored study needs a study_name (workers and reruns find it by name)")
+    study = open_study(storage, study_name, direction, sampler_seed)
+    _claim_study(study, obj[0], base)
+    poll = min(5.0, heartbeat_s)
+    while True:
+        requeue_stale(study, stale_after_s, max_requeues)
+        done, running = _finished(study)
+        room = n_trials - done - running
+        if room <= 0:
+            if running == 0:
+                break
+            time.sleep(poll)  # the others' trials finish or come back to the queue
+            continue
+        trials = _ask(study, min(batch_size, room), n_trials, parsed, sampler_seed)
+        if not trials:
+            time.sleep(poll)
+            continue
+        # every batch padded to one size: one compiled program for the whole search (and its reruns)
+        _run_batch(study, trials, base, parsed, obj, min(batch_size, n_trials), heartbeat_s, progress, out)
+        if out:
+            from cohac_jax.results import atomic_write_text
+
+            atomic_write_text(os.path.join(out, "trials.csv"), study.trials_dataframe().to_csv(index=False))
+    return study
+
+
+# ----------------------------------------------------------------------------------------------
+# Command-line helpers (`cohac search`)
+# ----------------------------------------------------------------------------------------------
+def parse_space_args(specs: list[str]) -> dict[str, tuple]:
+    """['detector.phi=0.05:0.5', 'detector.alpha=0.005:0.1:log'] -> {'detector.phi': (0.05, 0.5), ...}."""
+    space: dict[str, tuple] = {}
+    for text in specs:
+        name, _, rng = text.partition("=")
+        parts = rng.split(":")
+        try:
+            if not name.strip() or len(parts) not in (2, 3) or (len(parts) == 3 and parts[2] != "log"):
+                raise ValueError
+            space[name.strip()] = (float(parts[0]), float(parts[1]), *parts[2:])
+        except ValueError:
+            raise ConfigError(f"--space {text!r}: expected SECTION.FIELD=LO:HI or SECTION.FIELD=LO:HI:log") from None
+    return space
+
+
+def report(study: optuna.Study, names: list[str], top: int = 10) -> tuple[str, bool]:
+    """The best trial and a table of the `top` best (and failed) trials; False when none completed."""
+    trials = study.get_trials(deepcopy=False)
+    done = [t for t in trials if t.state == TrialState.COMPLETE]
+    failed = [t for t in trials if t.state == TrialState.FAIL]
+    lines = [f"\nstudy {study.study_name}: {len(done)} complete, {len(failed)} failed, {len(trials)} in all"]
+    if not done:
+        return "\n".join([*lines, "no trial completed (see each trial's fail_reason)"]), False
+    best = study.best_trial
+    lines.append(f"best trial {best.number}: value {best.value:.4f}")
+    lines += [f"  {k} = {best.params.get(k, math.nan):.6g}" for k in names]
+    rows = sorted(done, key=lambda t: t.value, reverse=study.direction.name == "MAXIMIZE")[:top]
+    lines.append("\n  trial     value  " + "  ".join(f"{k:>18}" for k in names))
+    for t in rows:
+        lines.append(
+            f"  {t.number:>5}  {t.value:8.4f}  " + "  ".join(f"{t.params.get(k, math.nan):>18.6g}" for k in names)
+        )
+    lines += [f"  {t.number:>5}      FAIL  {t.user_attrs.get('fail_reason', '')}" for t in failed[:top]]
+    return "\n".join(lines), True

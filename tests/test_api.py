@@ -1,5 +1,7 @@
 """The programmatic API: import cohac_jax, train in-process, evaluate, load from disk."""
 
+import pytest
+
 import cohac_jax
 
 
@@ -65,3 +67,32 @@ def test_population_rejects_bad_settings():
         cfg.replace(population=({"detector.phi": 2.0},))
     with pytest.raises(cohac_jax.ConfigError, match="population"):
         cfg.replace(population=(0.3,))
+
+
+def test_population_with_shape_changing_fields_runs_one_program_per_group():
+    """Settings that change shapes (here the detector window) are grouped, one compiled program per group, and
+    each setting still gives what it gives alone; the result keeps the population's order."""
+    import numpy as np
+
+    from cohac_jax import protocol
+
+    cfg = cohac_jax.presets.get("quick-smoke").runs[0][1].replace(seeds=(0, 1))
+    population = [
+        {"detector.window": 15, "detector.phi": 0.1},
+        {"detector.window": 30},
+        {"detector.window": 15, "detector.phi": 0.3, "hac.noise": 0.2},
+    ]
+    groups = cohac_jax.api.population_groups(cfg, population)
+    assert [idx for _, idx in groups] == [[0, 2], [1]]
+    before = protocol.train_chunk._cache_size()
+    pop = cohac_jax.train(cfg, population=population)
+    assert protocol.train_chunk._cache_size() - before <= 2 and pop.summary["groups"] == 2
+    assert sorted(pop.train["setting"].unique()) == [0, 1, 2] and pop.train["run"].nunique() == 6
+    for k, part in enumerate(pop.settings()):
+        assert part.config.detector.window == population[k]["detector.window"]
+        alone = cohac_jax.train(part.config)
+        np.testing.assert_allclose(part.tests["success"], alone.tests["success"].to_numpy(), atol=1e-6)
+        np.testing.assert_array_equal(part.train["length"].to_numpy(), alone.train["length"].to_numpy())
+        assert part.summary["values"] == population[k]
+    with pytest.raises(cohac_jax.ConfigError, match="unknown field"):
+        cohac_jax.train(cfg, population=[{"detector.windw": 3}])

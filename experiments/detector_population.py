@@ -36,7 +36,9 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--switch", type=int, default=60)
     ap.add_argument("--seeds", default="0,2")
+    ap.add_argument("--settings", default=None, help="indices into SETTINGS, comma-separated (default all)")
     a = ap.parse_args()
+    settings = SETTINGS if a.settings is None else [SETTINGS[int(i)] for i in a.settings.split(",")]
     base = cohac_jax.presets.get("fig5_3").runs[0][1]
     assert base.agent == "cohac"
     cfg = base.replace(
@@ -45,7 +47,7 @@ def main() -> None:
         seeds=tuple(int(s) for s in a.seeds.split(",")),
     )
     t = time.time()
-    res = cohac_jax.train(cfg, population=SETTINGS)
+    res = cohac_jax.train(cfg, population=settings)
     out = []
     for k, r in enumerate(res.settings()):
         w = r.windows
@@ -57,7 +59,7 @@ def main() -> None:
             )
         out.append(
             {
-                "setting": SETTINGS[k],
+                "setting": settings[k],
                 "matched_accuracy": r.summary.get("detector_matched_accuracy"),
                 "per_seed": per_seed,
             }

@@ -224,6 +224,9 @@ def test_envs_per_run_collects_episodes_side_by_side():
 
 
 def test_envs_per_run_must_divide_the_protocol():
+    # chunks are whole steps of N episodes (host slicing only)
+    p = ProtocolConfig(episodes=24, test_every=12, test_episodes_per_mode=1, chunk_episodes=5, envs_per_run=4)
+    assert [c.n for c in protocol.plan(p) if c.kind == "train"] == [4, 4, 4, 4, 4, 4]
     with pytest.raises(ConfigError, match="envs_per_run"):
         ProtocolConfig(episodes=10, test_every=5, envs_per_run=2)
     with pytest.raises(ConfigError, match="switch_every"):

@@ -64,7 +64,7 @@ class ProtocolConfig(_Base):
         _int(self, "chunk_episodes", 1)
         _int(self, "envs_per_run", 1, 4096)
         n = self.envs_per_run
-        for name in ("episodes", "test_every", "chunk_episodes"):
+        for name in ("episodes", "test_every"):  # chunks are rounded down to a multiple of it (`plan`)
             if getattr(self, name) % n:
                 _fail("ProtocolConfig", name, getattr(self, name), f"a multiple of envs_per_run = {n}")
         if not isinstance(self.test_advances_schedule, bool):
@@ -197,10 +197,12 @@ def plan(p: ProtocolConfig) -> list[Chunk]:
     """Training chunks of at most `chunk_episodes`, cut at every test phase; a test phase after every
     `test_every` training episodes (and none before training starts)."""
     out, e, phase = [], 0, 0
+    N = p.envs_per_run
+    chunk = max(N, p.chunk_episodes - p.chunk_episodes % N)  # whole steps of N episodes
     while e < p.episodes:
         nxt = min(p.episodes, (e // p.test_every + 1) * p.test_every)
         while e < nxt:
-            n = min(p.chunk_episodes, nxt - e)
+            n = min(chunk, nxt - e)
             out.append(Chunk("train", e, n))
             e += n
         if e % p.test_every == 0 and p.test_episodes_per_mode > 0:

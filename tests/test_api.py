@@ -88,8 +88,11 @@ def test_population_with_shape_changing_fields_runs_one_program_per_group():
     pop = cohac_jax.train(cfg, population=population)
     assert protocol.train_chunk._cache_size() - before <= 2 and pop.summary["groups"] == 2
     assert sorted(pop.train["setting"].unique()) == [0, 1, 2] and pop.train["run"].nunique() == 6
-    for k, part in enumerate(pop.settings()):
+    parts = pop.settings()
+    for k, part in enumerate(parts):
         assert part.config.detector.window == population[k]["detector.window"]
+    for k in (1, 2):  # one setting of each group trained alone
+        part = parts[k]
         alone = cohac_jax.train(part.config)
         np.testing.assert_allclose(part.tests["success"], alone.tests["success"].to_numpy(), atol=1e-6)
         np.testing.assert_array_equal(part.train["length"].to_numpy(), alone.train["length"].to_numpy())

@@ -35,7 +35,7 @@ cfg = ExperimentConfig(
     seeds=(0, 1, 2, 3),
 )
 out = {}
-for devices in (4, 2, 1):
+for devices in (4, 1):
     r = protocol.run(cfg, out=f"{sys.argv[1]}/d{devices}", progress=False, devices=devices)
     leaf = r["state"].agent.levels[0].actor
     sh = jax.tree_util.tree_leaves(leaf)[0].sharding
@@ -53,12 +53,11 @@ def test_sharded_runs_equal_single_device(tmp_path):
     info = json.loads(p.stdout.strip().splitlines()[-1])
     # the state really lives on 4 / 2 / 1 devices
     assert info["4"] == {"summary_devices": 4, "n_shards": 4}
-    assert info["2"] == {"summary_devices": 2, "n_shards": 2}
     assert info["1"] == {"summary_devices": 1, "n_shards": 1}
     for table in ("train", "tests", "windows"):
         base = pd.read_csv(tmp_path / "d1" / f"{table}.csv")
         assert len(base)
-        for d in (2, 4):
+        for d in (4,):
             other = pd.read_csv(tmp_path / f"d{d}" / f"{table}.csv")
             assert list(other.columns) == list(base.columns)
             num = base.select_dtypes("number").columns

@@ -25,10 +25,14 @@ def _no_persistent_cache_writes():
     compilation cache) in this module, where a heartbeat thread writes to SQLite beside the compile; the
     tests here do not need the cache, so it is off for them."""
     import jax
+    from jax._src import compilation_cache
 
+    # jax decides once per process whether the cache is used: reset that decision on the way in and out
     jax.config.update("jax_enable_compilation_cache", False)
+    compilation_cache.reset_cache()
     yield
     jax.config.update("jax_enable_compilation_cache", True)
+    compilation_cache.reset_cache()
 
 
 S = importlib.import_module("cohac_jax.search")  # the module; cohac_jax.search is the function

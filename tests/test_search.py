@@ -256,9 +256,11 @@ def test_two_cli_workers_share_one_study(tmp_path):
     for p, text in zip(procs, outputs, strict=True):
         assert p.returncode == 0, text
         assert "best trial" in text and "complete" in text
-    trials = optuna.load_study(study_name="shared", storage=storage).get_trials()
+    every = optuna.load_study(study_name="shared", storage=storage).get_trials()
+    trials = [t for t in every if t.state.is_finished()]
     assert sorted(t.number for t in trials) == list(range(8))  # distinct numbers, exactly the asked size
-    assert all(t.state.is_finished() for t in trials)
+    # a trial numbered past n_trials (both workers asked at the same moment) is put back, never run
+    assert all(t.state == TrialState.WAITING and t.number >= 8 for t in every if not t.state.is_finished())
     assert len({tuple(sorted(t.params.items())) for t in trials}) == 8
     pids = [t.system_attrs[S._WORKER]["pid"] for t in trials]
     assert set(pids) == {p.pid for p in procs}  # both workers ran trials

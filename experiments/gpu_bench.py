@@ -23,28 +23,37 @@ def main() -> None:
     ap.add_argument("--first", type=int, default=None, help="only the first N measurements of the plan")
     args = ap.parse_args()
     q = args.quick
+    ant_a = 20 if q else None  # the CPU check shortens ant episodes
     plan = [
         ("training", dict(name="thesis-pendulum", runs=1, episodes=3)),
         ("training", dict(name="thesis-pendulum", runs=64, episodes=3)),
         ("training", dict(name="reference-pendulum", runs=1, episodes=3)),
+        ("ant_step", dict(runs=1)),
+        ("mujoco_c", dict()),
+        ("ant_step", dict(runs=8 if q else 4096)),
+        ("ant_collect", dict(runs=1, actions=10)),
+        ("ant_collect", dict(runs=8 if q else 4096, actions=10)),
+        # the ant's wall time per training episode at envs_per_run N (issue 6): one run, N episodes side by side
+        *[
+            ("training", dict(name="ant", runs=1, episodes=n, envs_per_run=n, update_share=False, max_actions=ant_a))
+            for n in ((1, 2) if q else (1, 16, 64))
+        ],
         ("test_phase", dict(runs=5, per_mode=5 if q else 50, agent="cohac")),
         ("test_phase", dict(runs=5, per_mode=5 if q else 50, agent="hac")),
-        ("ant_step", dict(runs=1)),
-        ("ant_collect", dict(runs=1, actions=10)),
-        ("ant_step", dict(runs=8 if q else 4096)),
-        ("ant_collect", dict(runs=8 if q else 4096, actions=10)),
         ("training", dict(name="thesis-pendulum", runs=8, episodes=3)),
         ("training", dict(name="reference-pendulum", runs=64, episodes=3)),
         ("training", dict(name="thesis-pendulum", runs=256, episodes=3)),
     ]
     if q:
-        plan = [(k, {**a, "runs": min(a["runs"], 2)}) for k, a in plan if k != "training" or a["runs"] <= 8]
+        plan = [(k, {**a, "runs": min(a["runs"], 2)} if "runs" in a else a) for k, a in plan]
+        plan = [(k, a) for k, a in plan if k != "training" or a["runs"] <= 8]
     plan = plan[: args.first] if args.first else plan
     fns = {
         "training": B.bench_training,
         "test_phase": B.bench_test_phase,
         "ant_step": B.bench_ant_step,
         "ant_collect": B.bench_ant_collect,
+        "mujoco_c": B.bench_mujoco_c,
     }
     os.makedirs(args.out, exist_ok=True)
     records, t0 = [], time.time()

@@ -28,10 +28,16 @@ from cohac_jax.protocol import ExperimentConfig, ProtocolConfig
 WORKLOADS = ("thesis-pendulum", "reference-pendulum", "ant")
 
 
-def workload_config(name: str, runs: int, episodes: int) -> ExperimentConfig:
+def workload_config(name: str, runs: int, episodes: int, envs_per_run: int = 1) -> ExperimentConfig:
     if name not in WORKLOADS:
         raise ValueError(f"bench: unknown workload '{name}'; allowed: {list(WORKLOADS)}")
-    proto = ProtocolConfig(episodes=episodes, test_every=episodes, test_episodes_per_mode=0, chunk_episodes=episodes)
+    proto = ProtocolConfig(
+        episodes=episodes,
+        test_every=episodes,
+        test_episodes_per_mode=0,
+        chunk_episodes=episodes,
+        envs_per_run=envs_per_run,
+    )
     seeds = tuple(range(runs))
     if name == "thesis-pendulum":
         return ExperimentConfig(
@@ -81,23 +87,40 @@ def _time_chunk(cfg: ExperimentConfig) -> tuple[float, float, int, int]:
     return compile_s, time.perf_counter() - t, int(np.asarray(m["length"]).sum()), int(np.asarray(m["length"]).size)
 
 
-def bench_training(name: str, runs: int, episodes: int) -> dict[str, Any]:
-    cfg = workload_config(name, runs, episodes)
+def bench_training(
+    name: str,
+    runs: int,
+    episodes: int,
+    envs_per_run: int = 1,
+    max_actions: int | None = None,
+    update_share: bool = True,
+) -> dict[str, Any]:
+    """One timed chunk of `episodes` training episodes per run (`envs_per_run` of them side by side).
+
+    `max_actions` shortens episodes (a CPU check of the ant); `update_share=False` skips the second,
+    update-free compile and timing."""
+    cfg = workload_config(name, runs, episodes, envs_per_run)
+    if max_actions is not None:
+        cfg = cfg.replace(env=cfg.env.replace(max_actions=max_actions))
     compile_s, secs, steps, eps = _time_chunk(cfg)
-    no_upd = cfg.replace(hac=cfg.hac.replace(updates_per_episode=0))
-    _, secs0, steps0, _ = _time_chunk(no_upd)
-    # the no-update variant may run episodes of other lengths: compare time per primitive step
-    update_share = max(0.0, 1.0 - (secs0 / max(steps0, 1)) / (secs / max(steps, 1)))
+    share = None
+    if update_share:
+        no_upd = cfg.replace(hac=cfg.hac.replace(updates_per_episode=0))
+        _, secs0, steps0, _ = _time_chunk(no_upd)
+        # the no-update variant may run episodes of other lengths: compare time per primitive step
+        share = max(0.0, 1.0 - (secs0 / max(steps0, 1)) / (secs / max(steps, 1)))
     return {
         "workload": name,
         "runs": runs,
         "episodes": episodes,
+        "envs_per_run": envs_per_run,
+        "max_actions": cfg.env.max_actions,
         "device": _device(),
         "steps_per_s_per_run": steps / secs / runs,
         "steps_per_s_total": steps / secs,
         "episodes_per_s": eps / secs,
         "compile_s": compile_s,
-        "update_share": update_share,
+        "update_share": share,
         "peak_bytes": _peak_memory(),
         "wall_s": secs,
     }
@@ -213,3 +236,21 @@ def bench_test_phase(runs: int, per_mode: int, agent: str = "cohac") -> dict[str
         out[f"{key}_steps_per_s_total"] = float(np.asarray(m["length"]).sum()) / secs
     out["speedup"] = out["sequential_s"] / out["parallel_s"]
     return out
+
+
+def bench_mujoco_c(seconds: float = 3.0) -> dict[str, Any]:
+    """MuJoCo's C simulator stepping the same ant reacher model on one CPU thread: the reference that a single
+    MJX env's latency is compared with."""
+    import mujoco
+
+    from cohac_jax.envs import make_env
+
+    model = make_env("ant_reacher").mj_model
+    data = mujoco.MjData(model)
+    data.ctrl[:] = 0.5  # a pushing ant, so contacts are solved
+    n, t = 0, time.perf_counter()
+    while time.perf_counter() - t < seconds:
+        for _ in range(1000):
+            mujoco.mj_step(model, data)
+        n += 1000
+    return {"workload": "mujoco-c", "physics_steps_per_s": n / (time.perf_counter() - t), "device": "cpu:1 thread"}

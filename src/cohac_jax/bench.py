@@ -254,3 +254,48 @@ def bench_mujoco_c(seconds: float = 3.0) -> dict[str, Any]:
             mujoco.mj_step(model, data)
         n += 1000
     return {"workload": "mujoco-c", "physics_steps_per_s": n / (time.perf_counter() - t), "device": "cpu:1 thread"}
+
+
+def bench_update_roofline(name: str = "reference-pendulum", n: int = 200) -> dict[str, Any]:
+    """Is the update near what this device's matmuls allow? One bottom-level DDPG minibatch update of the
+    workload (in a scan of `n`, as in training) against a plain (batch x hidden) @ (hidden x hidden) matmul
+    chain of the same shape, both as FLOP/s (XLA's own count of the update's FLOPs)."""
+    from cohac_jax import hac as H
+    from cohac_jax import replay
+
+    cfg = workload_config(name, 1, 1)
+    hac = protocol.build_agent(cfg).hac
+    st = H.init_agent(hac, jax.random.PRNGKey(0))
+    nets = hac.levels[0].nets
+    ac = jax.tree_util.tree_map(lambda x: x[0], st.levels[0])
+    batch = replay.sample(st.buffers[0], jax.random.PRNGKey(0), cfg.hac.batch_size, 0)
+    one = jax.jit(lambda ac, b: nets.update(ac, b, st.hp.ddpg)[0]).lower(ac, batch).compile()
+    cost = one.cost_analysis()
+    flops = float((cost[0] if isinstance(cost, list) else cost)["flops"])
+
+    def best_of(fn, *args) -> float:
+        jax.block_until_ready(fn(*args))
+        ts = []
+        for _ in range(5):
+            t = time.perf_counter()
+            jax.block_until_ready(fn(*args))
+            ts.append(time.perf_counter() - t)
+        return min(ts) / n
+
+    loop = jax.jit(lambda ac, b: jax.lax.scan(lambda a, _: (nets.update(a, b, st.hp.ddpg)[0], None), ac, None, n)[0])
+    upd_s = best_of(loop, ac, batch)
+    B, h = cfg.hac.batch_size, cfg.hac.hidden[0]
+    w = jax.random.normal(jax.random.PRNGKey(1), (h, h)) / h
+    x = jax.random.normal(jax.random.PRNGKey(2), (B, h))
+    mm = jax.jit(lambda x: jax.lax.scan(lambda y, _: (jnp.tanh(y @ w), None), x, None, n)[0])
+    mm_s = best_of(mm, x)
+    return {
+        "workload": f"update-roofline:{name}",
+        "device": _device(),
+        "update_flops": flops,
+        "update_us": upd_s * 1e6,
+        "update_gflops_per_s": flops / upd_s / 1e9,
+        "matmul_shape": f"({B}x{h})@({h}x{h})",
+        "matmul_gflops_per_s": 2 * B * h * h / mm_s / 1e9,
+        "update_vs_matmul": (flops / upd_s) / (2 * B * h * h / mm_s),
+    }

@@ -36,3 +36,9 @@ clean:
 # make sweep: every preset at full size (GPU expected); make sweep SMOKE=1: the CPU-sized variants.
 sweep: $(STAMP)
 	$(BIN)/cohac sweep $(if $(SMOKE),--smoke --jobs 2 --out runs/sweep-smoke,--out runs/sweep)
+
+.PHONY: bench
+# make bench: every figure of docs/performance.md (GPU expected; writes runs/bench/bench.json as it goes);
+# make bench QUICK=1: the same plan at CPU sizes (about 11 minutes on a 2-core CPU).
+bench: $(STAMP)
+	$(BIN)/python experiments/gpu_bench.py --out runs/bench $(if $(QUICK),--quick)

@@ -257,18 +257,27 @@ def bench_mujoco_c(seconds: float = 3.0) -> dict[str, Any]:
 
 
 def bench_update_roofline(name: str = "reference-pendulum", n: int = 200) -> dict[str, Any]:
-    """Is the update near what this device's matmuls allow? One bottom-level DDPG minibatch update of the
-    workload (in a scan of `n`, as in training) against a plain (batch x hidden) @ (hidden x hidden) matmul
-    chain of the same shape, both as FLOP/s (XLA's own count of the update's FLOPs)."""
+    """Is the update near what this device's matmuls allow? The bottom level's DDPG minibatch update of the
+    workload in a scan of `n`, each on a fresh minibatch sampled from a full ring (as in training), against a
+    plain (batch x hidden) @ (hidden x hidden) matmul chain of the same shape, both as FLOP/s (XLA's own
+    count of one update's FLOPs).
+
+    A fixed minibatch would flatter the update: XLA hoists out of the loop whatever depends on the batch
+    alone (input concatenations, transposes for the weight gradients)."""
     from cohac_jax import hac as H
     from cohac_jax import replay
 
     cfg = workload_config(name, 1, 1)
     hac = protocol.build_agent(cfg).hac
     st = H.init_agent(hac, jax.random.PRNGKey(0))
-    nets = hac.levels[0].nets
+    nets, B = hac.levels[0].nets, cfg.hac.batch_size
+    ring = st.buffers[0]
+    ring = ring.replace(
+        data=jax.tree_util.tree_map(lambda x: jax.random.normal(jax.random.PRNGKey(3), x.shape), ring.data),
+        size=jnp.full_like(ring.size, ring.capacity),
+    )
     ac = jax.tree_util.tree_map(lambda x: x[0], st.levels[0])
-    batch = replay.sample(st.buffers[0], jax.random.PRNGKey(0), cfg.hac.batch_size, 0)
+    batch = replay.sample(ring, jax.random.PRNGKey(0), B, 0)
     one = jax.jit(lambda ac, b: nets.update(ac, b, st.hp.ddpg)[0]).lower(ac, batch).compile()
     cost = one.cost_analysis()
     flops = float((cost[0] if isinstance(cost, list) else cost)["flops"])
@@ -282,9 +291,14 @@ def bench_update_roofline(name: str = "reference-pendulum", n: int = 200) -> dic
             ts.append(time.perf_counter() - t)
         return min(ts) / n
 
-    loop = jax.jit(lambda ac, b: jax.lax.scan(lambda a, _: (nets.update(a, b, st.hp.ddpg)[0], None), ac, None, n)[0])
-    upd_s = best_of(loop, ac, batch)
-    B, h = cfg.hac.batch_size, cfg.hac.hidden[0]
+    def loop(ac, ring, hp, key):
+        def body(a, k):
+            return nets.update(a, replay.sample(ring, k, B, 0), hp)[0], None
+
+        return jax.lax.scan(body, ac, jax.random.split(key, n))[0]
+
+    upd_s = best_of(jax.jit(loop), ac, ring, st.hp.ddpg, jax.random.PRNGKey(1))
+    h = cfg.hac.hidden[0]
     w = jax.random.normal(jax.random.PRNGKey(1), (h, h)) / h
     x = jax.random.normal(jax.random.PRNGKey(2), (B, h))
     mm = jax.jit(lambda x: jax.lax.scan(lambda y, _: (jnp.tanh(y @ w), None), x, None, n)[0])

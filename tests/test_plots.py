@@ -304,3 +304,26 @@ def test_draw_all(preset, tmp_path):
     assert [os.path.basename(p) for p in paths] == ["fig_5_6.png", "fig_5_7.png"]
     for p in paths:
         check_png(p)
+
+
+def test_length_bands_stay_inside_the_action_budget():
+    """A 95% t-interval of few runs can reach past the 1000-step budget (or below 0); the band is clipped to
+    what an episode can be, the mean line is not touched."""
+    tests = pd.DataFrame(
+        {
+            "phase": [0, 0, 0],
+            "after_episodes": [200, 200, 200],
+            "run": [0, 1, 2],
+            "mode": [0, 0, 0],
+            "episode": [0, 0, 0],
+            "length": [1000, 1000, 300],
+            "success": [0, 0, 1],
+        }
+    )
+    res = {"tests": tests, "config": {"env": {"name": "pendulum"}}}
+    fig = Figure()
+    ax = fig.subplots()
+    P.length_over_training(ax, {"hac": res})
+    ys = np.concatenate([p.vertices[:, 1] for c in ax.collections for p in c.get_paths()])
+    assert ys.max() <= 1000.0 + 1e-9 and ys.min() >= 0.0
+    assert ax.lines[0].get_ydata()[0] == pytest.approx(2300 / 3)

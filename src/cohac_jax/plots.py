@@ -368,6 +368,18 @@ def _test_curve(tests: pd.DataFrame, column: str, mode: int | None = None) -> pd
     return df.groupby([x, r])[v].mean().unstack(r).sort_index()
 
 
+def _max_length(res: Results) -> float:
+    """An episode's primitive-step ceiling (the action budget) from a run's config; inf where unknown."""
+    env = (res.get("config") or {}).get("env") or {}
+    if env.get("max_actions"):
+        return float(env["max_actions"])
+    if not env.get("name"):
+        return np.inf
+    from cohac_jax.envs import make_env
+
+    return float(make_env(env["name"]).max_actions)
+
+
 def _curves(
     ax: Axes,
     results_by_label: Mapping[str, Any],
@@ -385,7 +397,7 @@ def _curves(
             log.warning("%s: no test phases with '%s'; skipped", label, column)
             continue
         c, lo, hi = _band(table, stat)
-        clip = (0.0, 1.0) if column == "success" else (0.0, np.inf)
+        clip = (0.0, 1.0) if column == "success" else (0.0, _max_length(res))
         _plot_band(ax, table.index.to_numpy(), c, lo, hi, _display(label, names), _color(label, i), clip=clip, **kw)
         drawn.append(label)
     return drawn
@@ -465,7 +477,8 @@ def train_length_over_training(
         if smooth > 1:
             table = table.rolling(smooth, center=True, min_periods=1).mean()
         c, lo, hi = _band(table, stat)
-        _plot_band(ax, table.index.to_numpy(), c, lo, hi, _display(label, names), _color(label, i), lw=1.0)
+        clip = (0.0, _max_length(res))  # display only: a t-interval of few runs can leave the feasible range
+        _plot_band(ax, table.index.to_numpy(), c, lo, hi, _display(label, names), _color(label, i), clip=clip, lw=1.0)
         drawn.append(label)
     ax.set_xlabel("training episode")
     ax.set_ylabel(

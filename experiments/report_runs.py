@@ -10,6 +10,7 @@ Works on runs stopped before their end (no summary.json): everything is computed
 from __future__ import annotations
 
 import argparse
+import json
 import os
 
 from cohac_jax import results as R
@@ -23,17 +24,23 @@ def rows(root: str) -> list[dict]:
         d = R.load(dirpath)
         cfg, tests, train, windows = d["config"], d["tests"], d["train"], d["windows"]
         n_modes = {"stationary": 1, "torque_sign": 2, "mass": 3}[cfg["env"]["modes"]]
-        s = R.summarize_frames(tests, train, windows, n_modes=n_modes)
-        out.append(
-            {
-                "dir": os.path.relpath(dirpath, root),
-                "agent": cfg["agent"],
-                "seeds": len(cfg["seeds"]),
-                "episodes_done": int(train["episode"].max()) + 1 if len(train) else 0,
-                "episodes_planned": cfg["protocol"]["episodes"],
-                **s,
-            }
-        )
+        population = cfg.get("population") or [{}]
+        # a population's tables hold every setting (column `setting`): one row each
+        for k, values in enumerate(population):
+            pick = (lambda t, k=k: t[t["setting"] == k] if "setting" in t else t) if len(population) > 1 else None
+            t_, tr_, w_ = (pick(x) for x in (tests, train, windows)) if pick else (tests, train, windows)
+            s = R.summarize_frames(t_, tr_, w_, n_modes=n_modes)
+            label = os.path.relpath(dirpath, root) + (f" {json.dumps(values)}" if len(population) > 1 else "")
+            out.append(
+                {
+                    "dir": label,
+                    "agent": cfg["agent"],
+                    "seeds": len(cfg["seeds"]),
+                    "episodes_done": int(tr_["episode"].max()) + 1 if len(tr_) else 0,
+                    "episodes_planned": cfg["protocol"]["episodes"],
+                    **s,
+                }
+            )
     return out
 
 

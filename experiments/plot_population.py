@@ -28,7 +28,7 @@ def main() -> None:
     by_label = {}
     for k, values in enumerate(population):
         label = json.dumps(values) if values else "defaults"
-        part = {t: d[t][d[t]["setting"] == k] if "setting" in d[t] else d[t] for t in R.TABLES}
+        part = {t: R.of_setting(d[t], k) for t in R.TABLES}
         by_label[label] = {**part, "config": cfg}
     n_modes = P._n_modes(cfg)
     fig = Figure(figsize=(5.2 * (n_modes + 1), 4.0))

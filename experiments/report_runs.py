@@ -27,8 +27,7 @@ def rows(root: str) -> list[dict]:
         population = cfg.get("population") or [{}]
         # a population's tables hold every setting (column `setting`): one row each
         for k, values in enumerate(population):
-            pick = (lambda t, k=k: t[t["setting"] == k] if "setting" in t else t) if len(population) > 1 else None
-            t_, tr_, w_ = (pick(x) for x in (tests, train, windows)) if pick else (tests, train, windows)
+            t_, tr_, w_ = (R.of_setting(x, k) for x in (tests, train, windows))
             s = R.summarize_frames(t_, tr_, w_, n_modes=n_modes)
             label = os.path.relpath(dirpath, root) + (f" {json.dumps(values)}" if len(population) > 1 else "")
             out.append(

@@ -59,7 +59,7 @@ class Results:
         def part(df: pd.DataFrame) -> pd.DataFrame:
             if not len(df) or "setting" not in df:
                 return df
-            d = df[df["setting"] == k].copy()
+            d = results.of_setting(df, k).copy()
             d["run"] -= d["run"].min()
             return d.reset_index(drop=True)
 

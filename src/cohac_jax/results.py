@@ -179,13 +179,18 @@ def success_curve(tests: pd.DataFrame) -> pd.DataFrame:
     )
 
 
+def of_setting(df: pd.DataFrame, k: int) -> pd.DataFrame:
+    """The rows of population setting k (a table without a `setting` column, or an empty one, as it is)."""
+    return df[df["setting"] == k] if len(df) and "setting" in df else df
+
+
 def summarize(store: ResultsStore, n_modes: int, setting: int | None = None) -> dict:
     """Final-phase success per mode and overall; detector matched accuracy and modules used.
 
     `setting`: only the runs of that population setting (tables with a `setting` column)."""
     frames = [store.frame(t) for t in ("tests", "train", "windows")]
     if setting is not None:
-        frames = [f[f["setting"] == setting] if len(f) else f for f in frames]
+        frames = [of_setting(f, setting) for f in frames]
     return summarize_frames(*frames, n_modes=n_modes)
 
 

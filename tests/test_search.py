@@ -18,23 +18,6 @@ import cohac_jax
 from cohac_jax import ConfigError, protocol
 from cohac_jax.cli import app
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _no_persistent_cache_writes():
-    """A clean-clone CI run once aborted (SIGABRT inside XLA's executable.serialize, writing the persistent
-    compilation cache) in this module, where a heartbeat thread writes to SQLite beside the compile; the
-    tests here do not need the cache, so it is off for them."""
-    import jax
-    from jax._src import compilation_cache
-
-    # jax decides once per process whether the cache is used: reset that decision on the way in and out
-    jax.config.update("jax_enable_compilation_cache", False)
-    compilation_cache.reset_cache()
-    yield
-    jax.config.update("jax_enable_compilation_cache", True)
-    compilation_cache.reset_cache()
-
-
 S = importlib.import_module("cohac_jax.search")  # the module; cohac_jax.search is the function
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PRESET = cohac_jax.presets.get("quick-smoke")

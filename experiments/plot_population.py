@@ -1,7 +1,10 @@
 """Test success over training per setting of a population run (experiments/population_run.py), overall and
 per mode, one line + 95% band per setting.
 
-    python experiments/plot_population.py DIR --out FILE.png [--title TEXT]
+    python experiments/plot_population.py DIR --out FILE.png [--title TEXT] [--settings 0,2] [--add LABEL=DIR ...]
+
+`--settings` keeps only those settings of DIR's population; `--add` draws another results directory beside
+them (a plain `cohac train` agent directory, e.g. a variant trained with the same seeds and protocol).
 """
 
 from __future__ import annotations
@@ -21,15 +24,25 @@ def main() -> None:
     ap.add_argument("root")
     ap.add_argument("--out", required=True)
     ap.add_argument("--title", default=None)
+    ap.add_argument("--settings", default=None, help="comma-separated setting indices of DIR (default: all)")
+    ap.add_argument("--add", action="append", default=[], help="LABEL=DIR: another results directory beside")
     a = ap.parse_args()
     d = R.load(a.root)
     cfg = d["config"]
     population = cfg.get("population") or [{}]
     by_label = {}
+    keep = None if a.settings is None else {int(k) for k in a.settings.split(",")}
     for k, values in enumerate(population):
+        if keep is not None and k not in keep:
+            continue
         label = json.dumps(values) if values else "defaults"
         part = {t: R.of_setting(d[t], k) for t in R.TABLES}
         by_label[label] = {**part, "config": cfg}
+    for spec in a.add:
+        label, _, path = spec.partition("=")
+        if not path:
+            raise SystemExit(f"--add {spec!r}: expected LABEL=DIR")
+        by_label[label] = R.load(path)
     n_modes = P._n_modes(cfg)
     fig = Figure(figsize=(5.2 * (n_modes + 1), 4.0))
     FigureCanvasAgg(fig)

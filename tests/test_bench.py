@@ -27,3 +27,12 @@ def test_training_bench_at_envs_per_run_counts_every_episode():
 def test_mujoco_c_reference_steps_the_ant_model():
     r = bench.bench_mujoco_c(seconds=0.2)
     assert r["physics_steps_per_s"] > 100
+
+
+@pytest.mark.parametrize("name", bench.WORKLOADS)
+@pytest.mark.parametrize("n", [1, 16, 64])
+def test_every_workload_builds_at_the_plans_envs_per_run(name, n):
+    # the bench plan's ant items run N = 16 and 64, which do not divide the thesis's switch interval of 200:
+    # it is rounded up to a multiple of N, so a GPU call does not fail at a config check
+    cfg = bench.workload_config(name, 1, n, n)
+    assert cfg.env.switch_every % n == 0 and 200 <= cfg.env.switch_every < 200 + n

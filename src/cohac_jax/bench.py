@@ -39,21 +39,24 @@ def workload_config(name: str, runs: int, episodes: int, envs_per_run: int = 1) 
         envs_per_run=envs_per_run,
     )
     seeds = tuple(range(runs))
+    # a mode switch must fall between chunks of N parallel episodes: the thesis's 200, rounded up to a multiple of N
+    switch = -(-200 // envs_per_run) * envs_per_run
     if name == "thesis-pendulum":
         return ExperimentConfig(
             agent="cohac",
-            env=EnvConfig(modes="torque_sign"),
+            env=EnvConfig(modes="torque_sign", switch_every=switch),
             protocol=proto,
             seeds=seeds,
             detector=DetectorConfig(max_modules=2, known_modes=2),
         )
     if name == "reference-pendulum":
         hac = HacConfig(levels=2, horizon=20, hidden=(64, 64), batch_size=100, updates_per_episode=100, gamma=0.95)
-        return ExperimentConfig(agent="hac", env=EnvConfig(modes="stationary"), hac=hac, protocol=proto, seeds=seeds)
+        env = EnvConfig(modes="stationary", switch_every=switch)
+        return ExperimentConfig(agent="hac", env=env, hac=hac, protocol=proto, seeds=seeds)
     hac = HacConfig.for_env("ant_reacher", pretrain_episodes=0)
     return ExperimentConfig(
         agent="cohac",
-        env=EnvConfig(name="ant_reacher", modes="torque_sign"),
+        env=EnvConfig(name="ant_reacher", modes="torque_sign", switch_every=switch),
         hac=hac,
         protocol=proto,
         seeds=seeds,

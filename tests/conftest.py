@@ -13,6 +13,9 @@ jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 _PEAK_MAPS: dict[str, int] = {}  # module -> memory maps at its end, before its programs are freed
+# Free above this count only: modules share compiled programs (the quick preset's, say), and one module
+# adds at most about 17,000 mappings, so the count stays well under 65,530.
+_FREE_ABOVE = 25_000
 
 
 def memory_maps() -> int:
@@ -34,10 +37,12 @@ def _free_compiled_programs(request):
     """Every XLA CPU executable keeps its JIT code in about ten memory mappings of its own, and jit caches
     keep every executable alive. The whole suite in one process compiles thousands of programs and crossed
     Linux's vm.max_map_count (65530) at about 80% of the run, where XLA's next mmap fails and it aborts
-    (SIGABRT inside a compile or the cache's serialize). Dropping the jit caches after each module frees them."""
+    (SIGABRT inside a compile or the cache's serialize). Dropping the jit caches after a module that leaves more
+    than `_FREE_ABOVE` mappings frees them."""
     yield
-    _PEAK_MAPS[request.module.__name__] = memory_maps()
-    free_compiled_programs()
+    n = _PEAK_MAPS[request.module.__name__] = memory_maps()
+    if n > _FREE_ABOVE or n < 0:
+        free_compiled_programs()
 
 
 def pytest_terminal_summary(terminalreporter):

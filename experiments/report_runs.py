@@ -16,30 +16,34 @@ import os
 from cohac_jax import results as R
 
 
+def rows_of(d: dict, label: str) -> list[dict]:
+    """One row per population setting of a loaded results directory (`results.load`)."""
+    cfg, tests, train, windows = d["config"], d["tests"], d["train"], d["windows"]
+    n_modes = {"stationary": 1, "torque_sign": 2, "mass": 3}[cfg["env"]["modes"]]
+    population = cfg.get("population") or [{}]
+    out = []
+    # a population's tables hold every setting (column `setting`): one row each
+    for k, values in enumerate(population):
+        t_, tr_, w_ = (R.of_setting(x, k) for x in (tests, train, windows))
+        s = R.summarize_frames(t_, tr_, w_, n_modes=n_modes)
+        out.append(
+            {
+                "dir": label + (f" {json.dumps(values)}" if len(population) > 1 else ""),
+                "agent": cfg["agent"],
+                "seeds": len(cfg["seeds"]),
+                "episodes_done": int(tr_["episode"].max()) + 1 if len(tr_) else 0,
+                "episodes_planned": cfg["protocol"]["episodes"],
+                **s,
+            }
+        )
+    return out
+
+
 def rows(root: str) -> list[dict]:
     out = []
     for dirpath, _, files in sorted(os.walk(root)):
-        if "config.json" not in files or "tests.csv" not in files:
-            continue
-        d = R.load(dirpath)
-        cfg, tests, train, windows = d["config"], d["tests"], d["train"], d["windows"]
-        n_modes = {"stationary": 1, "torque_sign": 2, "mass": 3}[cfg["env"]["modes"]]
-        population = cfg.get("population") or [{}]
-        # a population's tables hold every setting (column `setting`): one row each
-        for k, values in enumerate(population):
-            t_, tr_, w_ = (R.of_setting(x, k) for x in (tests, train, windows))
-            s = R.summarize_frames(t_, tr_, w_, n_modes=n_modes)
-            label = os.path.relpath(dirpath, root) + (f" {json.dumps(values)}" if len(population) > 1 else "")
-            out.append(
-                {
-                    "dir": label,
-                    "agent": cfg["agent"],
-                    "seeds": len(cfg["seeds"]),
-                    "episodes_done": int(tr_["episode"].max()) + 1 if len(tr_) else 0,
-                    "episodes_planned": cfg["protocol"]["episodes"],
-                    **s,
-                }
-            )
+        if "config.json" in files and "tests.csv" in files:
+            out += rows_of(R.load(dirpath), os.path.relpath(dirpath, root))
     return out
 
 

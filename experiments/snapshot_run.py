@@ -15,7 +15,6 @@ import json
 import os
 import shutil
 import sys
-import tempfile
 
 import numpy as np
 
@@ -68,18 +67,11 @@ def main() -> None:
     shutil.copyfile(os.path.join(a.run_dir, "config.json"), os.path.join(a.out_dir, "config.json"))
     tests = d["tests"][d["tests"]["after_episodes"] <= upto]
     R.atomic_write_text(os.path.join(a.out_dir, "tests.csv"), tests.to_csv(index=False))
-    # the report over the same prefix: a trimmed copy of the run's tables
-    with tempfile.TemporaryDirectory() as tmp:
-        shutil.copyfile(os.path.join(a.run_dir, "config.json"), os.path.join(tmp, "config.json"))
-        for name, df in (
-            ("tests", tests),
-            ("train", d["train"][d["train"]["episode"] < upto]),
-            ("windows", d["windows"][d["windows"]["episode"] < upto]),
-        ):
-            df.to_csv(os.path.join(tmp, f"{name}.csv"), index=False)
-        rows = report_runs.rows(tmp)
-    for r in rows:
-        r["dir"] = os.path.basename(os.path.normpath(a.run_dir)) + r["dir"].removeprefix(".")
+    # the report over the same prefix of the run's tables
+    prefix = {**d, "tests": tests}
+    for name in ("train", "windows"):
+        prefix[name] = d[name][d[name]["episode"] < upto]
+    rows = report_runs.rows_of(prefix, os.path.basename(os.path.normpath(a.run_dir)))
     R.atomic_write_json(os.path.join(a.out_dir, "report.json"), rows)
     R.atomic_write_text(os.path.join(a.out_dir, "report.md"), report_runs.table(rows) + "\n")
     R.atomic_write_text(os.path.join(a.out_dir, "spawns.json"), json.dumps(spawns(d, upto), indent=1) + "\n")

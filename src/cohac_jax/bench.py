@@ -316,3 +316,98 @@ def bench_update_roofline(name: str = "reference-pendulum", n: int = 200) -> dic
         "matmul_gflops_per_s": 2 * B * h * h / mm_s / 1e9,
         "update_vs_matmul": (flops / upd_s) / (2 * B * h * h / mm_s),
     }
+
+
+# ---- HLO op counts (issue 16): what a compiled step launches, countable on any backend ----
+
+_TRIVIAL_OPS = frozenset({"parameter", "get-tuple-element", "tuple", "constant", "bitcast"})
+
+
+def hlo_op_counts(text: str) -> dict[str, Any]:
+    """Op counts per computation of an optimized HLO module's text, and per while-loop body.
+
+    On a GPU every non-trivial op of a loop body (a fusion, a cuBLAS custom call, a copy, a nested loop)
+    is at least one kernel launch per iteration, so a body's count is the per-step launch floor."""
+    import re
+
+    comps: dict[str, dict[str, int]] = {}
+    whiles: list[tuple[str, str, str]] = []  # (computation holding it, condition, body)
+    branches: list[tuple[str, list[str]]] = []
+    cur = None
+    head = re.compile(r"^(?:ENTRY\s+)?%?([\w.\-]+)\s.*\{$")
+    opcode = re.compile(r"\s([a-z][a-z0-9\-]*)\(")
+    for line in text.splitlines():
+        s = line.strip()
+        if cur is None:
+            m = head.match(s)
+            if m and "->" in s:
+                cur = m.group(1)
+                comps[cur] = {}
+            continue
+        if s == "}":
+            cur = None
+            continue
+        if "=" not in s:
+            continue
+        m = opcode.search(" " + s.split("=", 1)[1])
+        if not m:
+            continue
+        op = m.group(1)
+        comps[cur][op] = comps[cur].get(op, 0) + 1
+        if op == "while":
+            c = re.search(r"condition=%?([\w.\-]+)", s)
+            b = re.search(r"body=%?([\w.\-]+)", s)
+            if c and b:
+                whiles.append((cur, c.group(1), b.group(1)))
+        elif op == "conditional":
+            bc = re.search(r"branch_computations=\{([^}]*)\}", s)
+            names = [x.strip().lstrip("%") for x in bc.group(1).split(",")] if bc else []
+            tc = re.search(r"true_computation=%?([\w.\-]+)", s)
+            fc = re.search(r"false_computation=%?([\w.\-]+)", s)
+            names += [x.group(1) for x in (tc, fc) if x]
+            branches.append((cur, names))
+
+    def kernels(name: str) -> int:
+        return sum(n for op, n in comps.get(name, {}).items() if op not in _TRIVIAL_OPS)
+
+    loops = []
+    for parent, cond, body in whiles:
+        ops = {op: n for op, n in comps.get(body, {}).items() if op not in _TRIVIAL_OPS}
+        loops.append(
+            {
+                "body": body,
+                "in": parent,
+                "body_ops": kernels(body),
+                "condition_ops": kernels(cond),
+                "fusions": ops.get("fusion", 0),
+                "custom_calls": ops.get("custom-call", 0),
+                "nested_whiles": ops.get("while", 0),
+                "conditionals": ops.get("conditional", 0),
+                "by_op": dict(sorted(ops.items(), key=lambda kv: -kv[1])),
+            }
+        )
+    summary = {
+        "computations": len(comps),
+        "while_loops": len(loops),
+        "conditionals": len(branches),
+        "max_body_ops": max((lp["body_ops"] for lp in loops), default=0),
+        "total_ops": sum(kernels(c) for c in comps),
+    }
+    return {
+        "summary": summary,
+        "loops": loops,
+        "branches": [{"in": p, "ops": [kernels(n) for n in names]} for p, names in branches],
+    }
+
+
+def hlo_stats(cfg: ExperimentConfig) -> dict[str, Any]:
+    """`hlo_op_counts` of one compiled training chunk of `cfg` on the default backend."""
+    agent = protocol.build_agent(cfg)
+    modes = jnp.asarray(protocol.training_modes(cfg))
+    state = protocol.init_state(agent, cfg)
+    compiled = protocol.train_chunk.lower(agent, cfg.env.modes, cfg.protocol.envs_per_run, state, modes).compile()
+    out = hlo_op_counts(compiled.as_text())
+    out["device"] = _device()
+    out["agent"] = cfg.agent
+    out["runs"] = len(cfg.seeds)
+    return out

@@ -132,6 +132,37 @@ def precision_item(out: str, runs: int, episodes: int) -> None:
         print("precision", rec["precision"], rec.get("wall_s"), rec.get("steps_per_s_per_run"), flush=True)
 
 
+def share_item(out: str, plan: list[tuple[int, int]], episodes: int) -> None:
+    """Several processes on one device (issue 16's grid): P processes of R runs each, started together."""
+    recs = []
+    env = dict(os.environ, XLA_PYTHON_CLIENT_PREALLOCATE="false")
+    for runs, procs in plan:
+        t = time.time()
+        ps = [
+            subprocess.Popen(
+                [sys.executable, "-c", CHILD, "thesis-pendulum", str(runs), str(episodes)],
+                env=env,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.PIPE,
+                text=True,
+            )
+            for _ in range(procs)
+        ]
+        outs = [p.communicate() for p in ps]
+        got = [json.loads(ln[7:]) for o, _ in outs for ln in o.splitlines() if ln.startswith("RECORD ")]
+        rec = {
+            "runs": runs,
+            "procs": procs,
+            "wall_s_each": [r["wall_s"] for r in got],
+            "steps_per_s_per_run_each": [r["steps_per_s_per_run"] for r in got],
+            "process_s": round(time.time() - t, 1),
+            "errors": [e[-1500:] for o, e in outs if "RECORD " not in o],
+        }
+        recs.append(rec)
+        _write(os.path.join(out, "share.json"), recs)
+        print("share", json.dumps({k: v for k, v in rec.items() if k != "errors"}), flush=True)
+
+
 def floor_item(out: str, probe: str, runs: str) -> None:
     p = subprocess.run([sys.executable, probe, "128", runs], capture_output=True, text=True)
     with open(os.path.join(out, "floor.txt"), "w") as f:
@@ -144,7 +175,7 @@ def main() -> None:
     ap.add_argument("--out", required=True)
     ap.add_argument("--quick", action="store_true", help="CPU sizes (a check of the script)")
     ap.add_argument("--floor", default=None, help="path of the shared step-floor probe")
-    ap.add_argument("--items", default="hlo,trace,floor,precision")
+    ap.add_argument("--items", default="hlo,trace,precision,share,floor")
     args = ap.parse_args()
     os.makedirs(args.out, exist_ok=True)
     q = args.quick
@@ -158,6 +189,8 @@ def main() -> None:
                 trace_item(args.out, 1)
             elif item == "precision":
                 precision_item(args.out, 2 if q else 64, 1 if q else 3)
+            elif item == "share":
+                share_item(args.out, [(1, 1), (1, 4), (64, 1), (64, 2)] if not q else [(1, 1), (1, 2)], 1 if q else 3)
             elif item == "floor" and args.floor:
                 floor_item(args.out, args.floor, "1,4" if q else "1,64")
         except Exception as e:  # keep going: one broken item must not cost the call's others

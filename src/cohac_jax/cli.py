@@ -197,6 +197,49 @@ def _sweep_parallel(names: list[str], out: str, seeds: int | None, resume: bool,
         _fail(f"presets failed: {failed} (their output is above; finished presets are intact)")
 
 
+@app.command("grid")
+def grid_cmd(
+    preset: Annotated[list[str], typer.Option("--preset", "-p", help="a preset to train (repeatable)")],
+    out: Annotated[str, typer.Option(help="results folder: one folder per preset, figures, claims.md, grid.json")],
+    seeds: Annotated[int | None, typer.Option(help="seeds per agent (0..N-1; default each preset's)")] = None,
+    episodes: Annotated[int | None, typer.Option(help="training episodes (overrides the presets)")] = None,
+    set_: Annotated[
+        list[str] | None, typer.Option("--set", help="override SECTION.FIELD=VALUE for every agent")
+    ] = None,
+    agent: Annotated[list[str] | None, typer.Option(help="only these agents/variants of the presets")] = None,
+    smoke: Annotated[bool, typer.Option(help="each preset's CPU-sized -smoke variant")] = False,
+    procs: Annotated[int | None, typer.Option(min=1, help="worker processes (default one per program)")] = None,
+    budget_s: Annotated[
+        float | None, typer.Option(help="wall-time budget of the whole job: stop cleanly before")
+    ] = None,
+    reserve_s: Annotated[float, typer.Option(help="seconds of the budget kept for figures and archive")] = 30.0,
+    resume: Annotated[bool, typer.Option(help="continue an interrupted grid in --out from its checkpoints")] = False,
+    checkpoint: Annotated[bool, typer.Option(help="write checkpoints (--no-checkpoint: tables only)")] = True,
+    archive: Annotated[str | None, typer.Option(help="also write a .tar.gz of the tables and figures here")] = None,
+    figures: Annotated[bool, typer.Option(help="draw the figures at the end")] = True,
+) -> None:
+    """Train every agent of every named preset at the same time on one device (one process per program);
+    an agent several presets share trains once. Tables are written after every chunk."""
+    from cohac_jax import grid
+    from cohac_jax.checkpoint import CheckpointError
+    from cohac_jax.config import ConfigError
+    from cohac_jax.protocol import RunDirError
+
+    names = tuple(p + "-smoke" if smoke and not p.endswith(("-smoke", ".toml")) else p for p in preset)
+    spec = grid.Spec(names, seeds, episodes, tuple(set_ or ()), tuple(agent or ()))
+    try:
+        grid.resolve(spec)  # every error before a process starts
+        rec = grid.run_grid(spec, out, procs, budget_s, reserve_s, resume, checkpoint, archive, figures=figures)
+    except (ConfigError, RunDirError, CheckpointError, FileNotFoundError) as e:
+        _fail(str(e))
+    typer.echo(
+        f"grid {'finished' if rec['finished'] else 'NOT finished'} in {rec['wall_s']} s (compile {rec['compile_s']} s)"
+        f"; projected {rec['projected_wall_s']} s; {os.path.join(out, 'grid.json')}"
+    )
+    if rec["failed"]:
+        raise typer.Exit(1)
+
+
 @app.command("search")
 def search_cmd(
     preset: Annotated[str, typer.Option("--preset", "-p", help="preset name (see `cohac presets`) or a .toml file")],

@@ -1,0 +1,168 @@
+"""`cohac grid`: jobs resolved once per distinct agent, trained side by side, tables per preset (issue 16).
+
+The end-to-end grid is tiny: fig5_3-smoke's hac and ddpg and fig5_5-smoke's hac (the same program as
+fig5_3's: its detector section is unused), 2 seeds, 4 episodes of 40 actions, two worker processes.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tarfile
+
+import pandas as pd
+import pytest
+
+from cohac_jax import grid, grid_worker, protocol
+from cohac_jax.config import ConfigError
+from cohac_jax.protocol import RunDirError
+
+TINY = (
+    "protocol.episodes=4",
+    "protocol.test_every=2",
+    "protocol.chunk_episodes=2",
+    "protocol.test_episodes_per_mode=2",
+    "env.max_actions=40",
+    "env.switch_every=2",
+)
+SPEC = grid.Spec(("fig5_3-smoke", "fig5_5-smoke"), 2, None, TINY, ("hac", "ddpg"))
+
+
+def test_resolve_trains_a_shared_agent_once():
+    jobs = grid.resolve(grid.Spec(("fig5_3-smoke", "fig5_5-smoke", "fig5_6-smoke", "fig5_11-smoke", "beyond-smoke")))
+    uses = {j.name: sorted(f"{m.preset}/{m.label}" for m in j.members) for j in jobs}
+    assert uses["fig5_3-smoke-cohac"] == ["beyond-smoke/cohac", "fig5_3-smoke/cohac", "fig5_6-smoke/cohac"]
+    assert uses["fig5_3-smoke-hac"] == ["fig5_3-smoke/hac", "fig5_5-smoke/hac"]  # detector section ignored
+    assert uses["fig5_6-smoke-oracle"] == ["fig5_11-smoke/oracle", "fig5_6-smoke/oracle"]
+    assert len(jobs) == 8  # 4 + 1 + 2 + 2 + 3 = 12 preset agents, 4 of them repeats
+    # each member keeps its preset's own config (fig5_5 has no detector section)
+    hac = next(j for j in jobs if j.name == "fig5_3-smoke-hac")
+    assert hac.members[0].config != hac.members[1].config
+
+
+def test_detector_free_agents_ignore_the_detector_section():
+    """What `canonical` relies on: the built agent (the compiled programs' key, with everything a run's state
+    is made from) does not depend on the detector section for agents without a detector. That the tables are
+    identical is checked end to end below (fig5_5's hac alone vs the grid's job, fig5_3's config)."""
+    base = protocol.ExperimentConfig(agent="hac")
+    for agent in grid.DETECTORLESS:
+        a = base.replace(agent=agent)
+        b = a.replace(detector=a.detector.replace(max_modules=5, window=77, hidden=(9,), phi=0.9))
+        assert protocol.build_agent(a) == protocol.build_agent(b), agent
+        assert grid.canonical(a) == grid.canonical(b)
+    a = base.replace(agent="cohac")
+    assert grid.canonical(a) == a
+
+
+@pytest.mark.parametrize(
+    "spec, where",
+    [
+        (grid.Spec(()), "at least one preset"),
+        (grid.Spec(("fig5_3-smoke", "fig5_3-smoke")), "twice"),
+        (grid.Spec(("nope",)), "unknown preset"),
+        (grid.Spec(("fig5_3-smoke",), agents=("zzz",)), "--agent"),
+        (grid.Spec(("fig5_3-smoke",), seeds=0), "--seeds"),
+        (grid.Spec(("fig5_3-smoke",), overrides=("hac.hidden=-1",)), "fig5_3-smoke"),
+    ],
+)
+def test_bad_grid_input_fails_before_anything_runs(spec, where):
+    with pytest.raises(ConfigError, match=where):
+        grid.resolve(spec)
+
+
+def test_costs_and_projection():
+    recs = [
+        {"kind": "train", "n": 2, "dur": 30.0},  # the first pays the compile
+        {"kind": "train", "n": 2, "dur": 2.0},
+        {"kind": "test", "n": 0, "dur": 9.0},
+        {"kind": "train", "n": 2, "dur": 4.0},
+    ]
+    costs = grid.chunk_costs(recs)
+    assert costs == {"train": 1.5, "test": 9.0}
+    chunks = protocol.plan(protocol.ProtocolConfig(episodes=8, test_every=4, chunk_episodes=2))
+    assert [c.kind for c in chunks] == ["train", "train", "test", "train", "train", "test"]
+    assert grid.remaining_s(chunks, 3, costs) == (1.5 * 4 + 9.0, True)
+    assert grid.remaining_s(chunks, 3, {"train": 1.0, "test": None}) == (4.0, False)
+
+
+def test_grid_dir_refuses_another_grid(tmp_path):
+    jobs = grid.resolve(SPEC)
+    grid._prepare(SPEC, jobs, str(tmp_path), resume=False)
+    with pytest.raises(RunDirError, match="--resume"):
+        grid._prepare(SPEC, jobs, str(tmp_path), resume=False)
+    other = grid.Spec(SPEC.presets, 3, None, SPEC.overrides, SPEC.agents)
+    with pytest.raises(RunDirError, match="different grid"):
+        grid._prepare(other, grid.resolve(other), str(tmp_path), resume=True)
+    grid._prepare(SPEC, jobs, str(tmp_path), resume=True)
+
+
+@pytest.fixture(scope="module")
+def tiny_grid(tmp_path_factory):
+    out = tmp_path_factory.mktemp("grid") / "g"
+    archive = str(out) + ".tar.gz"
+    lines: list[str] = []
+    rec = grid.run_grid(SPEC, str(out), checkpoint=False, archive=archive, echo=lines.append, poll_s=0.2)
+    return str(out), archive, rec, lines
+
+
+def test_grid_end_to_end(tiny_grid):
+    out, archive, rec, lines = tiny_grid
+    assert rec["finished"] and not rec["failed"] and rec["device"] == ["cpu"]
+    assert rec["presets"] == ["fig5_3-smoke", "fig5_5-smoke"]
+    assert rec["seeds"] == {"fig5_3-smoke": [0, 1], "fig5_5-smoke": [0, 1]}
+    assert rec["episodes"] == {"fig5_3-smoke": 4, "fig5_5-smoke": 4}
+    assert rec["wall_s"] > rec["compile_s"] > 0 and rec["procs"] == 2
+    assert json.load(open(os.path.join(out, "grid.json")))["finished"]
+    assert any("projected finish" in ln for ln in lines)
+    for preset, label in (("fig5_3-smoke", "hac"), ("fig5_3-smoke", "ddpg"), ("fig5_5-smoke", "hac")):
+        d = os.path.join(out, preset, label)
+        tests = pd.read_csv(os.path.join(d, "tests.csv"))
+        assert sorted(tests["after_episodes"].unique()) == [2, 4] and len(tests) == 2 * 2 * 2
+        assert pd.read_csv(os.path.join(d, "train.csv"))["episode"].max() == 3
+        assert json.load(open(os.path.join(d, "summary.json")))["final_success"]["per_seed"]
+    # one program served both presets; each folder keeps its own preset's config
+    a, b = (open(os.path.join(out, p, "hac", "train.csv")).read() for p in ("fig5_3-smoke", "fig5_5-smoke"))
+    assert a == b
+    cfg3 = json.load(open(os.path.join(out, "fig5_3-smoke", "hac", "config.json")))
+    cfg5 = json.load(open(os.path.join(out, "fig5_5-smoke", "hac", "config.json")))
+    assert cfg3["detector"]["known_modes"] == 2 and cfg5["detector"]["known_modes"] != 2
+    claims = open(os.path.join(out, "claims.md")).read()
+    assert "fig5_5-smoke/hac" in claims and "fig5_3-smoke/ddpg" in claims
+    assert os.listdir(os.path.join(out, "figures", "fig5_3-smoke"))
+    with tarfile.open(archive) as tar:
+        names = tar.getnames()
+    assert "g/fig5_5-smoke/hac/tests.csv" in names and "g/grid.json" in names
+    assert not any("checkpoints" in n for n in names)
+
+
+def test_grid_tables_equal_a_preset_trained_alone(tiny_grid, tmp_path):
+    """The grid changes only where and when a program runs: fig5_5's hac trained by itself writes the same."""
+    out = tiny_grid[0]
+    cfg = next(m.config for j in grid.resolve(SPEC) for m in j.members if m.preset == "fig5_5-smoke")
+    protocol.run(cfg, out=str(tmp_path / "alone"), progress=False, checkpoint=False)
+    for name in grid.TABLE_FILES:
+        assert open(tmp_path / "alone" / name).read() == open(os.path.join(out, "fig5_5-smoke", "hac", name)).read()
+
+
+def test_deadline_stops_cleanly_and_resume_finishes(tiny_grid, tmp_path):
+    """A job past its deadline stops after a whole chunk (tables = that prefix); --resume then finishes it with
+    the tables of an uninterrupted run."""
+    import time
+
+    out = str(tmp_path / "g")
+    job = next(j for j in grid.resolve(SPEC) if j.config.agent == "hac")
+    grid._prepare(SPEC, grid.resolve(SPEC), out, resume=False)
+    assert grid_worker.run_job(job, out, time.time(), resume=False, checkpoint=True) == "stopped"
+    d = os.path.join(out, "_jobs", job.name)
+    train = pd.read_csv(os.path.join(d, "train.csv"))
+    assert train["episode"].max() == 1  # the first chunk only
+    events = [json.loads(ln)["event"] for ln in open(os.path.join(d, "progress.jsonl"))]
+    assert events == ["start", "chunk", "stopped"]
+    assert grid_worker.run_job(job, out, None, resume=True, checkpoint=True) == "done"
+    full = os.path.join(tiny_grid[0], "_jobs", job.name)
+    for name in ("tests.csv", "train.csv"):  # hac has no windows
+        # the same float32 values; the resumed file prints them as float64 (rows reloaded from the CSV are
+        # float64, so pandas upcasts the new ones), hence a comparison in float32
+        a, b = (pd.read_csv(os.path.join(x, name)) for x in (d, full))
+        f = a.select_dtypes("float").columns
+        pd.testing.assert_frame_equal(a.astype(dict.fromkeys(f, "float32")), b.astype(dict.fromkeys(f, "float32")))

@@ -14,6 +14,8 @@ keeps nothing), under a wall-time budget (default 520 s, inside a call's 600 s w
 (every preset's tables, summaries, figures, claims.md, grid.json, grid.log; rewritten every 60 s while the
 grid runs; over 15 MiB it comes as grid.tar.gz.part00, part01, ...: `cat grid.tar.gz.part* | tar xz`),
 grid.json, claims.md and grid.log. Check it at smoke size on a CPU with `--smoke --ret runs/gpu_grid_smoke`.
+Other ways to share the GPU, for a comparison: `--procs 1` (every program in one process, one thread
+each) and `--mps` (the workers under CUDA's MPS daemon; not yet tried there).
 """
 
 from __future__ import annotations
@@ -21,10 +23,26 @@ from __future__ import annotations
 import argparse
 import os
 import shutil
+import subprocess
 import sys
 import time
 
 from cohac_jax import grid
+
+
+def mps_start() -> dict | None:
+    """Start CUDA's MPS daemon, so the workers' kernels share the GPU at once instead of time-slicing
+    between process contexts. Not yet tried on the device: a missing or failing daemon is reported and the
+    grid runs without it. Returns the environment the daemon was started with (None: not started)."""
+    if not shutil.which("nvidia-cuda-mps-control"):
+        print("mps: nvidia-cuda-mps-control not found; running without MPS", flush=True)
+        return None
+    for name, d in (("CUDA_MPS_PIPE_DIRECTORY", "/tmp/mps-pipe"), ("CUDA_MPS_LOG_DIRECTORY", "/tmp/mps-log")):
+        os.makedirs(d, exist_ok=True)
+        os.environ[name] = d  # the workers inherit it
+    p = subprocess.run(["nvidia-cuda-mps-control", "-d"], capture_output=True, text=True)
+    print(f"mps: daemon start exit status {p.returncode} {p.stderr.strip()[:300]}", flush=True)
+    return dict(os.environ) if p.returncode == 0 else None
 
 
 def main() -> None:
@@ -39,7 +57,9 @@ def main() -> None:
     ap.add_argument("--procs", type=int, default=None, help="worker processes (default one per program)")
     ap.add_argument("--set", dest="sets", action="append", default=[], help="SECTION.FIELD=VALUE for every agent")
     ap.add_argument("--smoke", action="store_true", help="the presets' -smoke variants (a CPU check)")
+    ap.add_argument("--mps", action="store_true", help="run the workers under CUDA MPS (untested; see mps_start)")
     a = ap.parse_args()
+    mps = mps_start() if a.mps else None
     names = tuple(p + ("-smoke" if a.smoke else "") for p in a.presets.split(",") if p)
     spec = grid.Spec(names, a.seeds, a.episodes, tuple(a.sets))
     os.makedirs(a.ret, exist_ok=True)
@@ -48,6 +68,8 @@ def main() -> None:
     rec = grid.run_grid(
         spec, a.out, a.procs, a.budget_s, a.reserve_s, checkpoint=False, archive=archive, archive_every_s=60.0
     )
+    if mps:
+        subprocess.run(["nvidia-cuda-mps-control"], input="quit\n", text=True, env=mps, check=False)
     for name in ("grid.json", "claims.md", "grid.log"):
         src = os.path.join(a.out, name)
         if os.path.exists(src):

@@ -45,7 +45,7 @@ bench: $(STAMP)
 
 .PHONY: grid
 # make grid: the thesis's pendulum grid at full size in one job, every agent of every preset at once, one
-# process per compiled program (GPU expected; runs/grid; RESUME=1 continues it). make grid SMOKE=1: the -smoke
+# thread per compiled program (GPU expected; runs/grid; RESUME=1 continues it). make grid SMOKE=1: the -smoke
 # variants, 2 seeds (CPU). fig5_14 is the Ant Reacher: GRID_PRESETS="... fig5_14" adds it.
 GRID_PRESETS ?= fig5_3 fig5_5 fig5_6 fig5_9 fig5_11 fig5_12 fig5_13 beyond
 grid: $(STAMP)

@@ -111,7 +111,7 @@ def test_grid_end_to_end(tiny_grid):
     assert rec["presets"] == ["fig5_3-smoke", "fig5_5-smoke"]
     assert rec["seeds"] == {"fig5_3-smoke": [0, 1], "fig5_5-smoke": [0, 1]}
     assert rec["episodes"] == {"fig5_3-smoke": 4, "fig5_5-smoke": 4}
-    assert rec["wall_s"] > rec["compile_s"] > 0 and rec["procs"] == 2
+    assert rec["wall_s"] > 0 and rec["compile_s"] > 0 and rec["procs"] == 1  # both programs in one process
     assert json.load(open(os.path.join(out, "grid.json")))["finished"]
     assert any("projected finish" in ln for ln in lines)
     for preset, label in (("fig5_3-smoke", "hac"), ("fig5_3-smoke", "ddpg"), ("fig5_5-smoke", "hac")):

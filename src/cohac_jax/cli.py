@@ -208,7 +208,7 @@ def grid_cmd(
     ] = None,
     agent: Annotated[list[str] | None, typer.Option(help="only these agents/variants of the presets")] = None,
     smoke: Annotated[bool, typer.Option(help="each preset's CPU-sized -smoke variant")] = False,
-    procs: Annotated[int | None, typer.Option(min=1, help="worker processes (default one per program)")] = None,
+    procs: Annotated[int | None, typer.Option(min=1, help="worker processes (default 1: a thread per program)")] = None,
     budget_s: Annotated[
         float | None, typer.Option(help="wall-time budget of the whole job: stop cleanly before")
     ] = None,
@@ -218,8 +218,8 @@ def grid_cmd(
     archive: Annotated[str | None, typer.Option(help="also write a .tar.gz of the tables and figures here")] = None,
     figures: Annotated[bool, typer.Option(help="draw the figures at the end")] = True,
 ) -> None:
-    """Train every agent of every named preset at the same time on one device (one process per program);
-    an agent several presets share trains once. Tables are written after every chunk."""
+    """Train every agent of every named preset at the same time on one device (one thread per program); an
+    agent several presets share trains once. Tables are written after every chunk."""
     from cohac_jax import grid
     from cohac_jax.checkpoint import CheckpointError
     from cohac_jax.config import ConfigError

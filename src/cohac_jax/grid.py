@@ -2,14 +2,15 @@
 
     cohac grid --preset fig5_3 --preset fig5_6 ... --out DIR [--seeds 5] [--episodes 3000] [--budget-s 540]
 
-How the device is shared: one worker process per compiled program (`--procs` packs them into fewer
-processes, one thread per program). A device runs the programs of one process one after another (one
-compute stream, one execute thread per device), so programs in threads of one process would queue behind
-each other's episode loops; processes each have their own stream and overlap their launch- and sync-bound
-loops. Programs are as large as the grid allows: an agent that several presets share (identical config
-once the sections it ignores are normalised: `canonical`) is one program whose tables go to every preset
-that names it. The pendulum grid has no two distinct agents of one compiled shape, so there is nothing to
-merge into populations.
+How the device is shared: every compiled program in one worker process, one thread each (`--procs N`
+spreads them over N processes instead). Several processes on one GPU are a loss: four 1-run processes on an
+H200 each ran 6.6x slower than one alone, 0.6x the summed throughput (`experiments/gpu_profile.py` share
+item, session 5). In one process the programs' kernels share the device's stream, so one program's kernels
+can run while another's host thread waits on its loop predicate (not yet measured on a GPU). Programs are as
+large as the grid allows: an agent that several presets share (identical config once the sections it
+ignores are normalised: `canonical`) is one program whose tables go to every preset that names it. The
+pendulum grid has no two distinct agents of one compiled shape, so there is nothing to merge into
+populations.
 
 Layout of DIR (each preset folder is what `cohac train --preset P --out DIR/P` writes, so `cohac plot`,
 `experiments/report_runs.py` and `cohac_jax.load` read it unchanged):
@@ -32,7 +33,6 @@ import signal
 import statistics
 import subprocess
 import sys
-import tarfile
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -215,10 +215,10 @@ class _JobState:
             for name in TABLE_FILES:
                 src = os.path.join(self.dir, name)
                 if os.path.exists(src):
-                    _link(src, os.path.join(out, m.preset, m.label, name))
+                    link_file(src, os.path.join(out, m.preset, m.label, name))
 
 
-def _link(src: str, dst: str) -> None:
+def link_file(src: str, dst: str) -> None:
     import shutil
 
     tmp = dst + ".tmp-link"
@@ -286,9 +286,10 @@ def run_grid(
     poll_s: float = 1.0,
 ) -> dict:
     """Train every job of `spec` at once into `out` and finish (summaries, figures, claims, grid.json,
-    archive). `procs`: worker processes (default one per job; fewer packs jobs into threads). `budget_s`:
+    archive). `procs`: worker processes, the jobs dealt round-robin, one thread each (default 1). `budget_s`:
     the whole call's wall time; jobs stop cleanly `reserve_s` before it (the finish's time), and a worker
-    still running `reserve_s / 2` before it is terminated. Returns the grid.json record."""
+    still running `0.8 reserve_s` before it is terminated. Returns the grid.json record."""
+    from cohac_jax import grid_finish as F
     from cohac_jax.results import atomic_write_json
 
     t0 = time.time()
@@ -305,7 +306,7 @@ def run_grid(
         if resume:
             s.poll()  # earlier sessions' chunks count as done
     deadline = t0 + budget_s - reserve_s if budget_s else None
-    n = len(jobs) if procs is None else min(procs, len(jobs))
+    n = 1 if procs is None else min(procs, len(jobs))
     env, workers = _worker_env(), []
     os.makedirs(os.path.join(out, "_jobs"), exist_ok=True)
     for i in range(n):
@@ -341,7 +342,7 @@ def run_grid(
             if not alive:
                 break
             now = time.time()
-            if budget_s and now > t0 + budget_s - reserve_s / 2:
+            if budget_s and now > t0 + budget_s - 0.8 * reserve_s:
                 for p in alive:  # a chunk overran the budget: its job keeps the tables of the chunks before
                     p.send_signal(signal.SIGTERM)
                 for p in alive:
@@ -350,7 +351,7 @@ def run_grid(
                     except subprocess.TimeoutExpired:
                         p.kill()
             if archive and now - last_archive > archive_every_s:
-                write_archive(out, archive)
+                F.write_archive(out, archive)
                 last_archive = now
             time.sleep(poll_s)
     finally:
@@ -367,19 +368,19 @@ def run_grid(
         if s.status in ("waiting", "running"):  # its worker ended without a record: killed or crashed
             s.status, s.error = "error", f"worker ended (exit status {rc[s.job.name]}) without finishing"
     echo(_progress_line(states, t0, budget_s))
-    _finish_members(states, out)
+    F.finish_members(states, out)
     t_fig = time.time()
     if figures:
-        _figures(out, sorted({m.preset for j in jobs for m in j.members}), echo)
-    _claims(out, states, echo)
+        F.figures(out, sorted({m.preset for j in jobs for m in j.members}), echo)
+    F.claims(out, states, echo)
     rec = _record(spec, states, t0, procs, budget_s, True)
     rec["finish_s"] = round(time.time() - t_fig, 1)
     atomic_write_json(os.path.join(out, "grid.json"), rec)
     if archive:
-        files = write_archive(out, archive)
+        files = F.write_archive(out, archive)
         rec["archive"] = {os.path.basename(f): os.path.getsize(f) for f in files}
         atomic_write_json(os.path.join(out, "grid.json"), rec)
-        write_archive(out, archive)  # again, with the final grid.json (the same files, a few bytes longer)
+        F.write_archive(out, archive)  # again, with the final grid.json (the same files, a few bytes longer)
     return rec
 
 
@@ -409,8 +410,9 @@ def _record(spec: Spec, states: list[_JobState], t0: float, procs, budget_s, fin
     return {
         "device": sorted({s.device for s in states if s.device}),
         "wall_s": round(time.time() - t0, 1),
-        "compile_s": round(max(s.compile_s for s in states), 1),  # the programs compile side by side
-        "compile_s_sum": round(sum(s.compile_s for s in states), 1),
+        # a process's summed compile durations (its threads compile side by side, so this can exceed the wall
+        # time spent compiling): the largest over processes
+        "compile_s": round(max(s.compile_s for s in states), 1),
         "presets": list(spec.presets),
         "seeds": {p: list(c.seeds) for p, c in presets_seen.items()},
         "episodes": {p: c.protocol.episodes for p, c in presets_seen.items()},
@@ -420,7 +422,7 @@ def _record(spec: Spec, states: list[_JobState], t0: float, procs, budget_s, fin
         "failed": {s.job.name: s.error for s in states if s.status == "error"},
         "projected_wall_s": None if any(e is None for e, _ in ends) else round(max(e for e, _ in ends) - t0, 1),
         "projection_complete": all(k for _, k in ends),
-        "procs": procs or len(states),
+        "procs": min(procs or 1, len(states)),
         "budget_s": budget_s,
         "spec": spec.__dict__,
         "jobs": {
@@ -438,98 +440,3 @@ def _record(spec: Spec, states: list[_JobState], t0: float, procs, budget_s, fin
             for s, (e, _) in zip(states, ends, strict=True)
         },
     }
-
-
-def _finish_members(states: list[_JobState], out: str) -> None:
-    """Each member's summary.json: the job's own when it finished, else one computed from the prefix."""
-    from cohac_jax import results as R
-
-    for s in states:
-        own = os.path.join(s.dir, "summary.json")
-        for m in s.job.members:
-            dst = os.path.join(out, m.preset, m.label)
-            if s.status == "done" and os.path.exists(own):
-                _link(own, os.path.join(dst, "summary.json"))
-                continue
-            d = R.load(dst)
-            summary = R.summarize_frames(d["tests"], d["train"], d["windows"], n_modes=m.config.env.n_modes)
-            summary.update(agent=m.config.agent, finished=False, episodes_done=s.episodes_done, device=s.device)
-            R.atomic_write_json(os.path.join(dst, "summary.json"), summary)
-
-
-def _figures(out: str, preset_names: list[str], echo: Any) -> None:
-    from cohac_jax import plots
-
-    for name in preset_names:
-        try:
-            for path in plots.draw_all(os.path.join(out, name), os.path.join(out, "figures", name)):
-                echo(f"wrote {path}")
-        except Exception as e:  # a figure's failure must not cost the tables or the claim table
-            echo(f"figures of {name} FAILED: {type(e).__name__}: {e}")
-
-
-def _claims(out: str, states: list[_JobState], echo: Any) -> None:
-    """experiments/report_runs.py's table of every preset agent: claims.md and claims.json."""
-    import importlib.util
-
-    from cohac_jax import results as R
-
-    path = os.path.join(os.path.dirname(__file__), "..", "..", "experiments", "report_runs.py")
-    if not os.path.exists(path):
-        echo(f"no claim table: {path} not found (a checkout of the repository has it)")
-        return
-    spec = importlib.util.spec_from_file_location("report_runs", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    rows = []
-    for s in states:
-        for m in s.job.members:
-            rows += mod.rows_of(R.load(os.path.join(out, m.preset, m.label)), f"{m.preset}/{m.label}")
-    rows.sort(key=lambda r: r["dir"])
-    text = mod.table(rows)
-    R.atomic_write_text(os.path.join(out, "claims.md"), text + "\n")
-    R.atomic_write_json(os.path.join(out, "claims.json"), rows)
-    echo(text)
-
-
-def write_archive(out: str, path: str, part_bytes: int = 15 * 2**20) -> list[str]:
-    """A gzipped tar of `out` without checkpoints, locks or temporary files; returns the files written.
-    A preset's tables are hard links to its job's, so each table is stored once. Over `part_bytes` (the
-    device returns files of at most 16 MiB) it is split into `path.part00`, `path.part01`, ... (rejoin with
-    `cat path.part* > path`); stale parts or a stale whole file of an earlier write are removed."""
-    import glob
-
-    real = os.path.realpath(path)
-
-    def keep(info: tarfile.TarInfo) -> tarfile.TarInfo | None:
-        base = os.path.basename(info.name)
-        if base in ("checkpoints", ".lock") or base.startswith(".tmp") or ".tmp-link" in base:
-            return None
-        return info
-
-    tmp = path + ".tmp"
-    with tarfile.open(tmp, "w:gz") as tar:
-        for name in sorted(os.listdir(out)):
-            full = os.path.join(out, name)
-            if os.path.realpath(full).startswith(real):
-                continue
-            tar.add(full, arcname=os.path.join(os.path.basename(os.path.normpath(out)), name), filter=keep)
-    stale = set(glob.glob(glob.escape(path) + ".part[0-9][0-9]"))
-    if os.path.getsize(tmp) <= part_bytes:
-        os.replace(tmp, path)
-        written = [path]
-    else:
-        written = []
-        with open(tmp, "rb") as f:
-            for k, block in enumerate(iter(lambda: f.read(part_bytes), b"")):
-                part = f"{path}.part{k:02d}"
-                with open(part + ".tmp", "wb") as g:
-                    g.write(block)
-                os.replace(part + ".tmp", part)
-                written.append(part)
-        os.unlink(tmp)
-        stale.add(path)
-    for f in stale - set(written):
-        if os.path.exists(f):
-            os.unlink(f)
-    return written

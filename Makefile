@@ -34,8 +34,16 @@ clean:
 
 .PHONY: sweep
 # make sweep: every preset at full size (GPU expected); make sweep SMOKE=1: the CPU-sized variants.
+# make sweep CPU=1 [JOBS=n]: the CPU-size grid (issue 19) in the background at nice 15, resumable (the same
+# command continues it); log runs/sweep-cpu/sweep.log, finished tables in docs/results/cpu (docs/RESULTS.md).
 sweep: $(STAMP)
+ifdef CPU
+	@mkdir -p runs/sweep-cpu
+	@nohup nice -n 15 $(BIN)/cohac sweep --cpu --jobs $(or $(JOBS),1) --out runs/sweep-cpu --collect docs/results/cpu \
+	  --figures docs/figures/cpu >> runs/sweep-cpu/sweep.log 2>&1 & echo "sweep pid $$!, log runs/sweep-cpu/sweep.log"
+else
 	$(BIN)/cohac sweep $(if $(SMOKE),--smoke --jobs 2 --out runs/sweep-smoke,--out runs/sweep)
+endif
 
 .PHONY: bench
 # make bench: every figure of docs/performance.md (GPU expected; writes runs/bench/bench.json as it goes);

@@ -27,6 +27,7 @@ from cohac_jax.envs import Env
 from cohac_jax.hac import Hac, TrainState, Wiring, build, init_train_state
 
 AGENTS = ("cohac", "hac", "ddpg", "flat_cohac", "oracle", "onehot", "cohac_buffer")
+DETECTOR_AGENTS = ("cohac", "flat_cohac", "cohac_buffer")  # the only agents that build a Detector (`make_agent`)
 
 
 @dataclass(frozen=True)

@@ -139,11 +139,19 @@ def sweep(
     resume: Annotated[bool, typer.Option(help="continue interrupted runs")] = False,
     progress: Annotated[bool, typer.Option()] = True,
     jobs: Annotated[int, typer.Option(min=1, help="presets trained at once, each in its own process")] = 1,
+    cpu: Annotated[
+        bool, typer.Option(help="the CPU-size grid (-cpu presets, shared agents trained once; always resumes)")
+    ] = False,
+    collect: Annotated[str | None, typer.Option(help="--cpu: copy finished tables to DIR/<preset>/<agent>/")] = None,
+    figures: Annotated[str | None, typer.Option(help="--cpu: draw finished presets' figures into DIR")] = None,
 ) -> None:
     """Run every preset (full size: GPU expected; --smoke: CPU in minutes), then draw every figure."""
     from cohac_jax import presets
 
-    names = [n for n in presets.names() if n.endswith("-smoke") == smoke]
+    if cpu:
+        _sweep_cpu(out, only or [], jobs, collect, figures)
+        return
+    names = [n for n in presets.names() if n.endswith("-smoke") == smoke and not n.endswith("-cpu")]
     if only:
         wanted = {o if not smoke or o.endswith("-smoke") else o + "-smoke" for o in only}
         unknown = wanted - set(names)
@@ -159,6 +167,25 @@ def sweep(
     else:
         _sweep_parallel(names, out, seeds, resume, jobs)
     plot(out)
+
+
+def _sweep_cpu(out: str, only: list[str], jobs: int, collect: str | None, figures: str | None) -> None:
+    """The -cpu grid (`cpu_sweep.sweep`): jobs in order, `jobs` at a time, each resuming its directory."""
+    from cohac_jax import cpu_sweep
+    from cohac_jax.config import ConfigError
+    from cohac_jax.protocol import RunDirError
+
+    names = cpu_sweep.cpu_presets()
+    wanted = [o if o.endswith(cpu_sweep.SUFFIX) else o + cpu_sweep.SUFFIX for o in only]
+    unknown = sorted(set(wanted) - set(names))
+    if unknown:
+        _fail(f"--only {unknown}: unknown presets; available: {names}")
+    try:
+        failed = cpu_sweep.sweep(out, jobs, collect, figures, wanted or None)
+    except (ConfigError, RunDirError) as e:
+        _fail(str(e))
+    if failed:
+        _fail(f"jobs failed: {failed} (their output is above; finished jobs are intact; rerun to resume)")
 
 
 def _sweep_parallel(names: list[str], out: str, seeds: int | None, resume: bool, jobs: int) -> None:
@@ -286,7 +313,7 @@ def plot(directory: Annotated[str, typer.Argument(help="a preset results folder,
 def presets_cmd(
     show: Annotated[str | None, typer.Option(help="print one preset's resolved configs as JSON")] = None,
 ) -> None:
-    """List the presets (one per thesis figure, each with a -smoke variant)."""
+    """List the presets (one per thesis figure, each with a -smoke variant; pendulum ones with a -cpu variant)."""
     from cohac_jax import presets
 
     if show:

@@ -1,8 +1,9 @@
 """Experiment presets: one small TOML file per thesis figure, in `experiments/presets/`.
 
 A preset names the agents (or labelled variants) it compares and the config sections they share;
-its `[smoke]` table holds the overrides of its CPU-sized variant, listed as `<name>-smoke`. Keys are
-checked strictly: an unknown key is an error that names it and lists the allowed ones.
+its `[smoke]` table holds the overrides of its tiny variant, listed as `<name>-smoke`, and its optional `[cpu]`
+table those of its CPU-size variant (the thesis protocol with a smaller agent, issue 19), listed as
+`<name>-cpu`. Keys are checked strictly: an unknown key is an error that names it and lists the allowed ones.
 
     figure = "5.3"
     title = "Pendulum, 2 modes: CoHAC vs baselines"
@@ -32,9 +33,10 @@ from cohac_jax.detector import DetectorConfig
 from cohac_jax.protocol import ExperimentConfig, ProtocolConfig
 
 SECTIONS = {"env": EnvConfig, "hac": HacConfig, "detector": DetectorConfig, "protocol": ProtocolConfig}
-TOP_KEYS = {"figure", "title", "agents", "seeds", "moduled_level", "variants", "smoke", *SECTIONS}
+TOP_KEYS = {"figure", "title", "agents", "seeds", "moduled_level", "variants", "smoke", "cpu", *SECTIONS}
 VARIANT_KEYS = {"agent", "moduled_level", *SECTIONS}
-SMOKE_KEYS = {"seeds", "agents", *SECTIONS}
+SMOKE_KEYS = {"seeds", "agents", "title", *SECTIONS}
+VARIANT_TABLES = ("smoke", "cpu")  # name suffix "-<table>" -> the preset with that table's overrides
 
 
 def preset_dir() -> Path:
@@ -83,12 +85,17 @@ def _merge(*dicts: dict) -> dict:
     return out
 
 
-def from_dict(name: str, d: dict, smoke: bool = False) -> Preset:
-    """Build (and validate) a preset from its parsed TOML."""
+def from_dict(name: str, d: dict, smoke: bool = False, variant: str | None = None) -> Preset:
+    """Build (and validate) a preset from its parsed TOML; `variant` names an override table ("smoke", "cpu")."""
     _check_keys(f"preset '{name}'", d, TOP_KEYS)
-    if smoke:
-        s = d.get("smoke", {})
-        _check_keys(f"preset '{name}' [smoke]", s, SMOKE_KEYS)
+    variant = "smoke" if smoke else variant
+    if variant is not None:
+        if variant not in VARIANT_TABLES:
+            raise ConfigError(f"preset '{name}': unknown variant '{variant}'; allowed: {list(VARIANT_TABLES)}")
+        if variant != "smoke" and variant not in d:
+            raise ConfigError(f"preset '{name}' has no [{variant}] table")
+        s = d.get(variant, {})
+        _check_keys(f"preset '{name}' [{variant}]", s, SMOKE_KEYS)
         d = _merge(d, s)
     agents = list(d.get("agents", []))
     variants = d.get("variants", {})
@@ -114,10 +121,11 @@ def from_dict(name: str, d: dict, smoke: bool = False) -> Preset:
             **sections,
         )
         runs.append((label, cfg))
-    return Preset(name + ("-smoke" if smoke else ""), str(d.get("figure", "")), str(d.get("title", name)), tuple(runs))
+    suffix = f"-{variant}" if variant else ""
+    return Preset(name + suffix, str(d.get("figure", "")), str(d.get("title", name)), tuple(runs))
 
 
-def load_file(path: str | Path, smoke: bool = False) -> Preset:
+def load_file(path: str | Path, smoke: bool = False, variant: str | None = None) -> Preset:
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"preset file not found: {path}")
@@ -125,25 +133,32 @@ def load_file(path: str | Path, smoke: bool = False) -> Preset:
         d = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"preset file {path} is not valid TOML: {e}") from e
-    return from_dict(path.stem, d, smoke)
+    return from_dict(path.stem, d, smoke, variant)
+
+
+def _has_table(path: Path, table: str) -> bool:
+    try:
+        return table in tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError:
+        return False  # reported when the preset itself is loaded
 
 
 def names() -> list[str]:
-    """Every preset name: each figure's preset and its '-smoke' variant."""
+    """Every preset name: each figure's preset, its '-smoke' variant and its '-cpu' variant where it has one."""
     files = sorted(preset_dir().glob("*.toml"))
-    return [n for f in files for n in (f.stem, f.stem + "-smoke")]
+    return [n for f in files for n in (f.stem, f.stem + "-smoke", *([f.stem + "-cpu"] if _has_table(f, "cpu") else []))]
 
 
 def get(name: str) -> Preset:
-    """A preset by name (`fig5_3`, `fig5_3-smoke`, ...) or by path to a TOML file."""
+    """A preset by name (`fig5_3`, `fig5_3-smoke`, `fig5_3-cpu`, ...) or by path to a TOML file."""
     if name.endswith(".toml") or os.sep in name:
         return load_file(name)
-    smoke = name.endswith("-smoke")
-    stem = name[: -len("-smoke")] if smoke else name
+    variant = next((v for v in VARIANT_TABLES if name.endswith("-" + v)), None)
+    stem = name[: -len(variant) - 1] if variant else name
     path = preset_dir() / f"{stem}.toml"
-    if not path.exists():
+    if not path.exists() or (variant and variant != "smoke" and not _has_table(path, variant)):
         raise ConfigError(f"unknown preset '{name}'; available: {names()}")
-    return load_file(path, smoke)
+    return load_file(path, variant=variant)
 
 
 def parse_override(text: str) -> tuple[str, str, Any]:

@@ -1,0 +1,304 @@
+"""The CPU-size grid (issue 19): every `-cpu` preset's agents, each distinct run trained once, resumable.
+
+Presets share agents (fig5_3's cohac is fig5_6's, fig5_12's `cohac_linear`, fig5_13's and beyond's cohac), so
+the unit of work is a *job*: one distinct run config with the (preset, label) pairs that use it. A job trains
+into `<out>/agents/<label>-<key>/`; every use is a symlink `<out>/<preset>/<label>` to it, so `cohac plot
+<out>/<preset>` reads a preset as if it had trained alone. The key ignores the detector section for agents
+without a detector (hac, ddpg, oracle, onehot): their runs do not read it (a test checks it).
+
+Order: the detector-free jobs first, then the detector agents (whose defaults may still change: the `-cpu`
+presets spell the detector settings out), each group in figure order. Each job is its own process (`python -m
+cohac_jax.cpu_sweep job ...`), `jobs` at a time; a failed job is reported and the others go on. Every job always
+runs with `resume`, so the same command continues an interrupted grid where each job stopped.
+
+After each job: `<out>/grid.json` (status, wall time and projection per job), and with `collect` the finished
+jobs' tables copied to `<collect>/<preset>/<label>/` and the finished presets' figures drawn into `figures`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+
+from cohac_jax.agents import DETECTOR_AGENTS
+from cohac_jax.checkpoint import fingerprint
+from cohac_jax.protocol import ExperimentConfig, _lock, plan
+
+SUFFIX = "-cpu"
+COPIED = ("tests.csv", "train.csv", "windows.csv", "summary.json", "config.json")
+TIMING = "chunks.jsonl"  # one line per finished chunk: {"chunk", "kind", "start", "n", "wall_s", "t"}
+
+
+@dataclass
+class Job:
+    key: str
+    label: str  # the label of its first use
+    preset: str  # the preset of its first use (the job process resolves its config from it)
+    cfg: ExperimentConfig
+    uses: list[tuple[str, str]] = field(default_factory=list)  # (preset, label)
+
+    @property
+    def dirname(self) -> str:
+        return f"{self.label}-{self.key}"
+
+    @property
+    def uses_detector(self) -> bool:
+        return self.cfg.agent in DETECTOR_AGENTS
+
+
+def job_key(cfg: ExperimentConfig) -> str:
+    """What makes two runs the same: the checkpoint fingerprint, without the detector for detector-free agents."""
+    d = cfg.to_dict()
+    if cfg.agent not in DETECTOR_AGENTS:
+        d.pop("detector")
+    return fingerprint(d)[:8]
+
+
+def _figure_order(name: str) -> tuple:
+    """fig5_3 < fig5_5 < fig5_11 < ... < beyond (figures by number, then the rest by name)."""
+    m = re.fullmatch(r"fig(\d+)_(\d+)" + SUFFIX, name)
+    return (0, int(m[1]), int(m[2]), name) if m else (1, 0, 0, name)
+
+
+def cpu_presets() -> list[str]:
+    from cohac_jax import presets
+
+    return sorted((n for n in presets.names() if n.endswith(SUFFIX)), key=_figure_order)
+
+
+def make_jobs(names: list[str] | None = None) -> list[Job]:
+    """The grid's distinct runs in training order (detector-free first, then by figure, then by label order)."""
+    from cohac_jax import presets
+
+    jobs: dict[str, Job] = {}
+    for name in sorted(names or cpu_presets(), key=_figure_order):
+        for label, cfg in presets.get(name).runs:
+            k = job_key(cfg)
+            jobs.setdefault(k, Job(k, label, name, cfg)).uses.append((name, label))
+    return sorted(jobs.values(), key=lambda j: j.uses_detector)  # stable: figure order within each group
+
+
+# ----------------------------------------------------------------------------------------------
+# Progress and timing of one job directory
+# ----------------------------------------------------------------------------------------------
+def finished(run_dir: str) -> bool:
+    """protocol.run writes summary.json only once every chunk is done."""
+    return os.path.exists(os.path.join(run_dir, "summary.json"))
+
+
+def chunk_walls(run_dir: str) -> dict[int, dict]:
+    """The newest timing record per chunk (a resumed run repeats the chunks after its last checkpoint)."""
+    path = os.path.join(run_dir, TIMING)
+    out: dict[int, dict] = {}
+    if os.path.exists(path):
+        with open(path) as f:
+            for line in f:
+                try:
+                    r = json.loads(line)
+                except json.JSONDecodeError:  # a line cut by a kill
+                    continue
+                out[int(r["chunk"])] = r
+    return out
+
+
+def job_status(job: Job, out: str) -> dict:
+    """Episodes done, wall time so far (summed over sessions) and the projected total for the whole job."""
+    d = os.path.join(out, "agents", job.dirname)
+    walls = chunk_walls(d)
+    chunks = plan(job.cfg.protocol)
+    train = [r for r in walls.values() if r["kind"] == "train"]
+    tests = [r for r in walls.values() if r["kind"] == "test"]
+    eps = sum(r["n"] for r in train)
+    wall = sum(r["wall_s"] for r in walls.values())
+    n_tests = sum(c.kind == "test" for c in chunks)
+    if finished(d):
+        state, projected = "done", wall
+    else:
+        state = "running" if walls else "pending"
+        projected = None
+        if train and tests:  # the rates so far, applied to what is left
+            per_ep = sum(r["wall_s"] for r in train) / eps
+            per_test = sum(r["wall_s"] for r in tests) / len(tests)
+            projected = wall + per_ep * (job.cfg.protocol.episodes - eps) + per_test * (n_tests - len(tests))
+    return {
+        "job": job.dirname,
+        "agent": job.cfg.agent,
+        "uses": [f"{p}/{lbl}" for p, lbl in job.uses],
+        "detector": job.uses_detector,
+        "state": state,
+        "episodes": eps,
+        "of": job.cfg.protocol.episodes,
+        "test_phases": len(tests),
+        "wall_s": round(wall, 1),
+        "projected_s": None if projected is None else round(projected, 1),
+    }
+
+
+def status_table(rows: list[dict]) -> str:
+    """A markdown table of `job_status` rows with the grid's total."""
+    lines = [
+        "| job | used by | state | episodes | wall so far (h) | projected (h) |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    for r in rows:
+        proj = "?" if r["projected_s"] is None else f"{r['projected_s'] / 3600:.2f}"
+        lines.append(
+            f"| {r['job']} | {', '.join(r['uses'])} | {r['state']} | {r['episodes']} / {r['of']} "
+            f"| {r['wall_s'] / 3600:.2f} | {proj} |"
+        )
+    known = [r["projected_s"] for r in rows if r["projected_s"] is not None]
+    if known:
+        mean = sum(known) / len(known)
+        total = sum(r["projected_s"] if r["projected_s"] is not None else mean for r in rows)
+        lines.append(
+            f"\nGrid: {sum(r['wall_s'] for r in rows) / 3600:.2f} h so far; projected {total / 3600:.1f} h one job "
+            f"at a time ({len(rows) - len(known)} of {len(rows)} jobs not started, counted at the mean of the others)"
+        )
+    return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------------------------
+# Results: symlinks per preset, copies of finished tables, figures
+# ----------------------------------------------------------------------------------------------
+def link_uses(job: Job, out: str) -> None:
+    """`<out>/<preset>/<label>` -> `../agents/<job>` for every use, and each preset's preset.json."""
+    from cohac_jax import presets
+    from cohac_jax.results import atomic_write_json
+
+    for name, label in job.uses:
+        pdir = os.path.join(out, name)
+        os.makedirs(pdir, exist_ok=True)
+        if not os.path.exists(os.path.join(pdir, "preset.json")):
+            p = presets.get(name)
+            meta = {"name": p.name, "figure": p.figure, "title": p.title, "labels": [lbl for lbl, _ in p.runs]}
+            atomic_write_json(os.path.join(pdir, "preset.json"), meta)
+        link = os.path.join(pdir, label)
+        if not os.path.lexists(link):
+            os.symlink(os.path.join("..", "agents", job.dirname), link)
+
+
+def _copy_atomic(src: str, dst: str) -> None:
+    tmp = dst + ".tmp"
+    shutil.copyfile(src, tmp)
+    os.replace(tmp, dst)
+
+
+def collect(jobs: list[Job], out: str, dest: str, figures: str | None = None) -> list[str]:
+    """Copy every finished job's tables to `<dest>/<preset>/<label>/` (preset without the -cpu suffix), and draw
+    the figures of every preset whose jobs have all finished into `<figures>/<preset>/`. Returns the presets
+    finished."""
+    from cohac_jax import plots
+
+    done = [j for j in jobs if finished(os.path.join(out, "agents", j.dirname))]
+    for j in done:
+        for name, label in j.uses:
+            pdir = os.path.join(dest, name.removesuffix(SUFFIX))
+            os.makedirs(os.path.join(pdir, label), exist_ok=True)
+            for f in COPIED:
+                src = os.path.join(out, "agents", j.dirname, f)
+                if os.path.exists(src):
+                    _copy_atomic(src, os.path.join(pdir, label, f))
+            _copy_atomic(os.path.join(out, name, "preset.json"), os.path.join(pdir, "preset.json"))
+    done_uses = {u for j in done for u in j.uses}
+    presets = dict.fromkeys(name for j in jobs for name, _ in j.uses)
+    complete = [p for p in presets if all(u in done_uses for j in jobs for u in j.uses if u[0] == p)]
+    if figures is not None:
+        for name in complete:
+            short = name.removesuffix(SUFFIX)
+            plots.draw_all(os.path.join(dest, short), os.path.join(figures, short))
+    return complete
+
+
+def write_status(jobs: list[Job], out: str) -> list[dict]:
+    from cohac_jax.results import atomic_write_json
+
+    rows = [job_status(j, out) for j in jobs]
+    atomic_write_json(os.path.join(out, "grid.json"), {"updated": time.strftime("%Y-%m-%d %H:%M:%S"), "jobs": rows})
+    return rows
+
+
+# ----------------------------------------------------------------------------------------------
+# Running
+# ----------------------------------------------------------------------------------------------
+def run_job(preset: str, label: str, run_dir: str) -> None:
+    """Train one job (resuming whatever `run_dir` holds), appending one timing line per chunk."""
+    from cohac_jax import presets, protocol
+
+    cfg = dict(presets.get(preset).runs)[label]
+    os.makedirs(run_dir, exist_ok=True)
+    log = open(os.path.join(run_dir, TIMING), "a")
+    last = [time.time()]  # the first chunk's wall includes building, restoring and compiling
+
+    def on_chunk(k, c, m) -> None:
+        now = time.time()
+        rec = {"chunk": k, "kind": c.kind, "start": c.start, "n": c.n, "wall_s": round(now - last[0], 2), "t": now}
+        log.write(json.dumps(rec) + "\n")
+        log.flush()
+        last[0] = now
+        what = f"episodes {c.start}-{c.start + c.n}" if c.kind == "train" else f"test phase after {c.start}"
+        print(f"[{time.strftime('%H:%M:%S')}] {preset}/{label}: {what} in {rec['wall_s']:.0f} s", flush=True)
+
+    try:
+        protocol.run(cfg, out=run_dir, resume=True, progress=False, on_chunk=on_chunk)
+    finally:
+        log.close()
+
+
+def sweep(
+    out: str, jobs: int = 1, collect_to: str | None = None, figures: str | None = None, names: list[str] | None = None
+) -> list[str]:
+    """Train the grid's jobs, `jobs` processes at a time, in order; returns the jobs that failed."""
+    grid = make_jobs(names)
+    os.makedirs(os.path.join(out, "agents"), exist_ok=True)
+    lock = _lock(out)  # noqa: F841 (held for the sweep's lifetime: a second sweep of `out` is refused)
+    pending = [j for j in grid if not finished(os.path.join(out, "agents", j.dirname))]
+    running: list[tuple[Job, subprocess.Popen]] = []
+    failed: list[str] = []
+    print(f"grid: {len(grid)} jobs, {len(pending)} to train, {jobs} at a time", flush=True)
+
+    def after_job() -> None:
+        rows = write_status(grid, out)
+        if collect_to is not None:
+            collect(grid, out, collect_to, figures)
+        print(status_table(rows), flush=True)
+
+    after_job()
+    while pending or running:
+        while pending and len(running) < jobs:
+            j = pending.pop(0)
+            link_uses(j, out)
+            run_dir = os.path.join(out, "agents", j.dirname)
+            cmd = [sys.executable, "-m", "cohac_jax.cpu_sweep", "job", j.preset, j.label, run_dir]
+            print(f"[{time.strftime('%H:%M:%S')}] start {j.dirname} (used by {j.uses})", flush=True)
+            running.append((j, subprocess.Popen(cmd)))
+        time.sleep(2.0)
+        for j, proc in list(running):
+            if proc.poll() is None:
+                continue
+            running.remove((j, proc))
+            if proc.returncode != 0:
+                failed.append(j.dirname)
+                print(f"[{time.strftime('%H:%M:%S')}] FAILED {j.dirname} (exit {proc.returncode})", flush=True)
+            else:
+                print(f"[{time.strftime('%H:%M:%S')}] done {j.dirname}", flush=True)
+            after_job()
+    return failed
+
+
+def main(argv: list[str]) -> None:
+    if len(argv) == 4 and argv[0] == "job":
+        run_job(*argv[1:])
+    elif len(argv) == 2 and argv[0] == "status":
+        print(status_table(write_status(make_jobs(), argv[1])))
+    else:
+        raise SystemExit("usage: python -m cohac_jax.cpu_sweep job PRESET LABEL RUN_DIR | status OUT")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

@@ -1,0 +1,116 @@
+"""The CPU-size grid (issue 19): the -cpu presets, shared agents trained once, a resumable sweep that collects
+tables and figures."""
+
+import dataclasses
+import json
+import os
+import tomllib
+
+import pandas as pd
+from typer.testing import CliRunner
+
+from cohac_jax import cpu_sweep, presets, protocol
+from cohac_jax.cli import app
+from cohac_jax.detector import DetectorConfig
+
+CPU = [f"{n}-cpu" for n in ("fig5_3", "fig5_5", "fig5_6", "fig5_9", "fig5_11", "fig5_12", "fig5_13", "fig5_14")]
+
+
+def test_cpu_presets_run_the_thesis_protocol_with_the_detector_spelled_out():
+    assert cpu_sweep.cpu_presets() == [*CPU, "beyond-cpu"]
+    assert set(cpu_sweep.cpu_presets()) <= set(presets.names())
+    # every detector field but the per-figure module counts is written in the preset, so new library defaults
+    # (or a new field) cannot change a resumed grid without an explicit edit here
+    explicit = {f.name for f in dataclasses.fields(DetectorConfig)} - {"max_modules", "known_modes"}
+    for name in cpu_sweep.cpu_presets():
+        raw = tomllib.loads((presets.preset_dir() / f"{name.removesuffix('-cpu')}.toml").read_text())
+        assert set(raw["cpu"]["detector"]) == explicit, name
+        for label, cfg in presets.get(name).runs:
+            h, p = cfg.hac, cfg.protocol
+            assert (cfg.env.name, cfg.env.switch_every, cfg.seeds) == ("pendulum", 200, (0, 1, 2, 3, 4)), label
+            assert (p.episodes, p.test_every, p.test_episodes_per_mode) == (3000, 200, 200), label
+            assert (h.levels, h.horizon, h.hidden, h.batch_size, h.updates_per_episode, h.gamma) == (
+                2,
+                20,
+                (64, 64),
+                100,
+                100,
+                0.95,
+            ), label
+    jobs = cpu_sweep.make_jobs()
+    assert len(jobs) == 13
+    assert [j.uses_detector for j in jobs] == sorted(j.uses_detector for j in jobs)  # detector-free first
+    uses = {j.uses[0]: set(j.uses) for j in jobs}
+    assert uses[("fig5_3-cpu", "cohac")] == {
+        ("fig5_3-cpu", "cohac"),
+        ("fig5_6-cpu", "cohac"),
+        ("fig5_12-cpu", "cohac_linear"),
+        ("fig5_13-cpu", "cohac"),
+        ("beyond-cpu", "cohac"),
+    }
+    assert uses[("fig5_3-cpu", "hac")] == {("fig5_3-cpu", "hac"), ("fig5_5-cpu", "hac")}
+    oracle = {("fig5_6-cpu", "oracle"), ("fig5_11-cpu", "oracle"), ("fig5_14-cpu", "oracle")}
+    assert uses[("fig5_6-cpu", "oracle")] == oracle
+
+
+def test_a_detector_free_run_does_not_read_the_detector_section():
+    cfg = presets.get("quick-smoke").runs[1][1]  # hac
+    assert cfg.agent == "hac"
+    cfg = cfg.replace(seeds=(0,), protocol=cfg.protocol.replace(episodes=3, test_every=3, chunk_episodes=3))
+    other = cfg.replace(detector=cfg.detector.replace(max_modules=3, window=60, lr=0.1))
+    assert cpu_sweep.job_key(cfg) == cpu_sweep.job_key(other)
+    a, b = protocol.run(cfg, progress=False), protocol.run(other, progress=False)
+    for t in ("train", "tests"):
+        pd.testing.assert_frame_equal(a[t], b[t])
+    cohac = cfg.replace(agent="cohac")  # a detector agent's key does see its detector
+    assert cpu_sweep.job_key(cohac) != cpu_sweep.job_key(cohac.replace(detector=other.detector))
+
+
+TINY = """
+figure = "{figure}"
+agents = ["hac"]
+[env]
+modes = "torque_sign"
+[detector]
+max_modules = {modules}
+[cpu]
+seeds = [0, 1]
+protocol = {{ episodes = 4, test_every = 2, test_episodes_per_mode = 1, chunk_episodes = 2 }}
+env = {{ max_actions = 40, switch_every = 2 }}
+hac = {{ levels = 2, horizon = 5, hidden = [16], batch_size = 16, updates_per_episode = 2, buffer_episodes = 4 }}
+"""
+
+
+def test_sweep_trains_a_shared_agent_once_collects_and_resumes(tmp_path, monkeypatch):
+    pdir = tmp_path / "presets"
+    pdir.mkdir()
+    (pdir / "fig5_5.toml").write_text(TINY.format(figure="5.5", modules=2))
+    (pdir / "other.toml").write_text(TINY.format(figure="", modules=3))  # hac: the detector section is irrelevant
+    monkeypatch.setenv("COHAC_PRESETS", str(pdir))  # read by the job processes too
+    out, res_dir, fig_dir = tmp_path / "grid", tmp_path / "results", tmp_path / "figures"
+    args = ["sweep", "--cpu", "--out", str(out), "--collect", str(res_dir), "--figures", str(fig_dir)]
+    runner = CliRunner()
+    res = runner.invoke(app, args)
+    assert res.exit_code == 0, res.output
+    (job,) = cpu_sweep.make_jobs()
+    run_dir = out / "agents" / job.dirname
+    assert os.path.realpath(out / "fig5_5-cpu" / "hac") == os.path.realpath(out / "other-cpu" / "hac") == str(run_dir)
+    for f in ("tests.csv", "train.csv", "windows.csv", "summary.json"):
+        assert (res_dir / "fig5_5" / "hac" / f).read_bytes() == (res_dir / "other" / "hac" / f).read_bytes()
+    assert len(pd.read_csv(res_dir / "fig5_5" / "hac" / "train.csv")) == 4 * 2  # episodes x seeds
+    assert (fig_dir / "fig5_5" / "fig_5_5.png").exists() and list((fig_dir / "other").glob("*.png"))
+    (row,) = json.loads((out / "cpu_sweep.json").read_text())["jobs"]
+    assert row["state"] == "done" and row["episodes"] == 4 and row["test_phases"] == 2 and row["wall_s"] > 0
+    assert len(cpu_sweep.chunk_walls(str(run_dir))) == len(protocol.plan(job.cfg.protocol))
+    # the same command again: nothing left to train, tables untouched
+    before = (run_dir / "train.csv").read_bytes()
+    res = runner.invoke(app, args)
+    assert res.exit_code == 0 and "0 to train" in res.output
+    assert (run_dir / "train.csv").read_bytes() == before
+    # a second sweep of the same directory is refused while one runs
+    lock = protocol._lock(str(out))
+    res = runner.invoke(app, args)
+    lock.close()
+    assert res.exit_code == 2 and "locked" in res.output
+    res = runner.invoke(app, ["sweep", "--cpu", "--only", "fig9_9", "--out", str(out)])
+    assert res.exit_code == 2 and "unknown presets" in res.output

@@ -32,7 +32,7 @@ from cohac_jax.protocol import ExperimentConfig, _lock, plan
 
 SUFFIX = "-cpu"
 COPIED = ("tests.csv", "train.csv", "windows.csv", "summary.json", "config.json")
-TIMING = "chunks.jsonl"  # one line per finished chunk: {"chunk", "kind", "start", "n", "wall_s", "t"}
+TIMING = "chunks.jsonl"  # one line per finished chunk: {"chunk", "kind", "start", "n", "wall_s", "cpu_s", "t"}
 
 
 @dataclass
@@ -116,6 +116,7 @@ def job_status(job: Job, out: str) -> dict:
     tests = [r for r in walls.values() if r["kind"] == "test"]
     eps = sum(r["n"] for r in train)
     wall = sum(r["wall_s"] for r in walls.values())
+    cpu = sum(r.get("cpu_s", 0.0) for r in walls.values())
     n_tests = sum(c.kind == "test" for c in chunks)
     if finished(d):
         state, projected = "done", wall
@@ -136,30 +137,34 @@ def job_status(job: Job, out: str) -> dict:
         "of": job.cfg.protocol.episodes,
         "test_phases": len(tests),
         "wall_s": round(wall, 1),
+        "cpu_s": round(cpu, 1),
         "projected_s": None if projected is None else round(projected, 1),
+        "projected_cpu_s": None if projected is None or not wall else round(projected * cpu / wall, 1),
     }
 
 
+def _hours(s: float | None) -> str:
+    return "?" if s is None else f"{s / 3600:.2f}"
+
+
 def status_table(rows: list[dict]) -> str:
-    """A markdown table of `job_status` rows with the grid's total."""
-    lines = [
-        "| job | used by | state | episodes | wall so far (h) | projected (h) |",
-        "| --- | --- | --- | --- | --- | --- |",
-    ]
+    """A markdown table of `job_status` rows with the grid's totals (wall: on the loaded machine as it was; CPU:
+    the processes' own CPU time, all threads, which the other users' load does not inflate)."""
+    cols = ("wall so far", "CPU so far", "projected wall", "projected CPU")
+    lines = ["| job | used by | state | episodes | " + " | ".join(f"{c} (h)" for c in cols) + " |"]
+    lines.append("|" + " --- |" * (4 + len(cols)))
     for r in rows:
-        proj = "?" if r["projected_s"] is None else f"{r['projected_s'] / 3600:.2f}"
-        lines.append(
-            f"| {r['job']} | {', '.join(r['uses'])} | {r['state']} | {r['episodes']} / {r['of']} "
-            f"| {r['wall_s'] / 3600:.2f} | {proj} |"
-        )
-    known = [r["projected_s"] for r in rows if r["projected_s"] is not None]
-    if known:
-        mean = sum(known) / len(known)
-        total = sum(r["projected_s"] if r["projected_s"] is not None else mean for r in rows)
-        lines.append(
-            f"\nGrid: {sum(r['wall_s'] for r in rows) / 3600:.2f} h so far; projected {total / 3600:.1f} h one job "
-            f"at a time ({len(rows) - len(known)} of {len(rows)} jobs not started, counted at the mean of the others)"
-        )
+        hours = " | ".join(_hours(r[k]) for k in ("wall_s", "cpu_s", "projected_s", "projected_cpu_s"))
+        lines.append(f"| {r['job']} | {', '.join(r['uses'])} | {r['state']} | {r['episodes']} / {r['of']} | {hours} |")
+    for key, so_far, what in (("projected_s", "wall_s", "wall"), ("projected_cpu_s", "cpu_s", "CPU")):
+        known = [r[key] for r in rows if r[key] is not None]
+        if known:
+            total = sum(known) + (len(rows) - len(known)) * sum(known) / len(known)
+            lines.append(
+                f"\nGrid {what}: {_hours(sum(r[so_far] for r in rows))} h so far, projected "
+                f"{_hours(total)} h one job at a time ({len(rows) - len(known)} of {len(rows)} jobs without a "
+                "projection yet, counted at the mean of the others)"
+            )
     return "\n".join(lines)
 
 
@@ -233,14 +238,15 @@ def run_job(preset: str, label: str, run_dir: str) -> None:
     cfg = dict(presets.get(preset).runs)[label]
     os.makedirs(run_dir, exist_ok=True)
     log = open(os.path.join(run_dir, TIMING), "a")
-    last = [time.time()]  # the first chunk's wall includes building, restoring and compiling
+    last = [time.time(), time.process_time()]  # the first chunk's includes building, restoring and compiling
 
     def on_chunk(k, c, m) -> None:
-        now = time.time()
-        rec = {"chunk": k, "kind": c.kind, "start": c.start, "n": c.n, "wall_s": round(now - last[0], 2), "t": now}
+        now, cpu = time.time(), time.process_time()  # process time: all threads, the cost apart from the load
+        rec = {"chunk": k, "kind": c.kind, "start": c.start, "n": c.n, "wall_s": round(now - last[0], 2)}
+        rec.update(cpu_s=round(cpu - last[1], 2), t=now)
         log.write(json.dumps(rec) + "\n")
         log.flush()
-        last[0] = now
+        last[:] = now, cpu
         what = f"episodes {c.start}-{c.start + c.n}" if c.kind == "train" else f"test phase after {c.start}"
         print(f"[{time.strftime('%H:%M:%S')}] {preset}/{label}: {what} in {rec['wall_s']:.0f} s", flush=True)
 

@@ -99,7 +99,7 @@ def test_sweep_trains_a_shared_agent_once_collects_and_resumes(tmp_path, monkeyp
         assert (res_dir / "fig5_5" / "hac" / f).read_bytes() == (res_dir / "other" / "hac" / f).read_bytes()
     assert len(pd.read_csv(res_dir / "fig5_5" / "hac" / "train.csv")) == 4 * 2  # episodes x seeds
     assert (fig_dir / "fig5_5" / "fig_5_5.png").exists() and list((fig_dir / "other").glob("*.png"))
-    (row,) = json.loads((out / "cpu_sweep.json").read_text())["jobs"]
+    (row,) = json.loads((out / "grid.json").read_text())["jobs"]
     assert row["state"] == "done" and row["episodes"] == 4 and row["test_phases"] == 2 and row["wall_s"] > 0
     assert len(cpu_sweep.chunk_walls(str(run_dir))) == len(protocol.plan(job.cfg.protocol))
     # the same command again: nothing left to train, tables untouched

@@ -21,6 +21,7 @@ import json
 import os
 import re
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -274,26 +275,37 @@ def sweep(
             collect(grid, out, collect_to, figures)
         print(status_table(rows), flush=True)
 
-    after_job()
-    while pending or running:
-        while pending and len(running) < jobs:
-            j = pending.pop(0)
-            link_uses(j, out)
-            run_dir = os.path.join(out, "agents", j.dirname)
-            cmd = [sys.executable, "-m", "cohac_jax.cpu_sweep", "job", j.preset, j.label, run_dir]
-            print(f"[{time.strftime('%H:%M:%S')}] start {j.dirname} (used by {j.uses})", flush=True)
-            running.append((j, subprocess.Popen(cmd)))
-        time.sleep(2.0)
-        for j, proc in list(running):
-            if proc.poll() is None:
-                continue
-            running.remove((j, proc))
-            if proc.returncode != 0:
-                failed.append(j.dirname)
-                print(f"[{time.strftime('%H:%M:%S')}] FAILED {j.dirname} (exit {proc.returncode})", flush=True)
-            else:
-                print(f"[{time.strftime('%H:%M:%S')}] done {j.dirname}", flush=True)
-            after_job()
+    def stop(signum, frame) -> None:  # a killed sweep stops its jobs too (each resumes from its last checkpoint)
+        for _, proc in running:
+            proc.terminate()
+        for _, proc in running:
+            proc.wait()
+        raise SystemExit(128 + signum)
+
+    previous = signal.signal(signal.SIGTERM, stop)
+    try:
+        after_job()
+        while pending or running:
+            while pending and len(running) < jobs:
+                j = pending.pop(0)
+                link_uses(j, out)
+                run_dir = os.path.join(out, "agents", j.dirname)
+                cmd = [sys.executable, "-m", "cohac_jax.cpu_sweep", "job", j.preset, j.label, run_dir]
+                print(f"[{time.strftime('%H:%M:%S')}] start {j.dirname} (used by {j.uses})", flush=True)
+                running.append((j, subprocess.Popen(cmd)))
+            time.sleep(2.0)
+            for j, proc in list(running):
+                if proc.poll() is None:
+                    continue
+                running.remove((j, proc))
+                if proc.returncode != 0:
+                    failed.append(j.dirname)
+                    print(f"[{time.strftime('%H:%M:%S')}] FAILED {j.dirname} (exit {proc.returncode})", flush=True)
+                else:
+                    print(f"[{time.strftime('%H:%M:%S')}] done {j.dirname}", flush=True)
+                after_job()
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     return failed
 
 

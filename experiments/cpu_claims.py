@@ -84,7 +84,7 @@ class Agent:
             return f"{self.name}: not started"
         t = self.data["tests"]
         last = f", {self.fmt()} after {int(t['after_episodes'].max())}" if len(t) else ""
-        return f"{self.name}: {self.episodes()} / 3000 episodes{last}"
+        return f"{self.name}: {self.episodes()} / {self.data['config']['protocol']['episodes']} episodes{last}"
 
 
 def _running(agents: list[Agent]) -> tuple[str, str] | None:
@@ -124,15 +124,16 @@ def claim_5_5(root: str) -> tuple[str, str]:
         return r
     every = h.data["config"]["env"]["switch_every"]
     jump, half = M.t_interval(switch_jumps(h.data["train"], every))
-    mean_len = h.data["train"]["length"].mean()
+    mean_len, succ = h.data["train"]["length"].mean(), h.data["train"]["success"].mean()
     text = (
-        f"length jump at a mode change {jump:+.1f} ± {half:.1f} steps (mean training length {mean_len:.0f}); "
-        f"final test {h.fmt()}"
+        f"length jump at a mode change {jump:+.1f} ± {half:.1f} steps (training: mean length {mean_len:.0f}, "
+        f"success {succ:.2f}); final test {h.fmt()}"
     )
-    return (
-        text,
-        "forgetting at the mode changes (not as the thesis)" if jump - half > 0 else "no forgetting (as the thesis)",
-    )
+    if not np.isfinite(jump - half):
+        return text, "not measurable (fewer than 2 seeds or no mode change)"
+    if jump - half > 0:
+        return text, "forgetting at the mode changes (not as the thesis)"
+    return text, "no forgetting (as the thesis)" + (" but hac hardly succeeds: little to forget" if succ < 0.05 else "")
 
 
 def claim_5_6(root: str) -> tuple[str, str]:

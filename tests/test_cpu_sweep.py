@@ -2,10 +2,13 @@
 tables and figures."""
 
 import dataclasses
+import importlib.util
 import json
 import os
+import pathlib
 import tomllib
 
+import numpy as np
 import pandas as pd
 from typer.testing import CliRunner
 
@@ -114,3 +117,21 @@ def test_sweep_trains_a_shared_agent_once_collects_and_resumes(tmp_path, monkeyp
     assert res.exit_code == 2 and "locked" in res.output
     res = runner.invoke(app, ["sweep", "--cpu", "--only", "fig9_9", "--out", str(out)])
     assert res.exit_code == 2 and "unknown presets" in res.output
+
+
+def _claims_script():
+    path = pathlib.Path(__file__).resolve().parents[1] / "experiments" / "cpu_claims.py"
+    spec = importlib.util.spec_from_file_location("cpu_claims", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_the_forgetting_measure_sees_a_jump_at_the_mode_changes_and_none_without():
+    claims = _claims_script()
+    episodes, runs, every = 400, 3, 100
+    ep = np.tile(np.arange(episodes), runs)
+    flat = pd.DataFrame({"run": np.repeat(np.arange(runs), episodes), "episode": ep, "length": 50.0 + 0 * ep})
+    forgets = flat.assign(length=np.where(ep % every < 10, 300.0, 50.0))  # longer right after each change
+    np.testing.assert_allclose(claims.switch_jumps(flat, every), 0.0)
+    np.testing.assert_allclose(claims.switch_jumps(forgets, every), (10 * 300 + 10 * 50) / 20 - 50)

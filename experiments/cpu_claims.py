@@ -81,7 +81,7 @@ class Agent:
 
     def progress(self) -> str:
         if self.data is None:
-            return f"{self.name}: not started"
+            return f"{self.name}: no tables yet"
         t = self.data["tests"]
         last = f", {self.fmt()} after {int(t['after_episodes'].max())}" if len(t) else ""
         return f"{self.name}: {self.episodes()} / {self.data['config']['protocol']['episodes']} episodes{last}"

@@ -14,12 +14,13 @@ import json
 import os
 
 from cohac_jax import results as R
+from cohac_jax.envs.mode_table import n_modes_of
 
 
 def rows_of(d: dict, label: str) -> list[dict]:
     """One row per population setting of a loaded results directory (`results.load`)."""
     cfg, tests, train, windows = d["config"], d["tests"], d["train"], d["windows"]
-    n_modes = {"stationary": 1, "torque_sign": 2, "mass": 3}[cfg["env"]["modes"]]
+    n_modes = n_modes_of(cfg["env"])
     population = cfg.get("population") or [{}]
     out = []
     # a population's tables hold every setting (column `setting`): one row each

@@ -165,7 +165,7 @@ def evaluate(result: Results, episodes_per_mode: int = 200, phase: int = 10_000)
     agent = protocol.build_agent(cfg)
     m = protocol.test_phase(
         agent,
-        cfg.env.modes,
+        cfg.env.table,
         cfg.env.n_modes,
         episodes_per_mode,
         protocol.parallel_tests(cfg.protocol),

@@ -39,6 +39,8 @@ def fingerprint(config_dict: dict) -> str:
     d = json.loads(json.dumps(config_dict, default=list))
     for host_side in ("chunk_episodes", "test_parallel"):  # how the protocol executes, not what it computes
         d.get("protocol", {}).pop(host_side, None)
+    if d.get("env", {}).get("mode_table", 0) is None:  # a named mode set: as before mode tables existed
+        d["env"].pop("mode_table")
     return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
 
 

@@ -51,31 +51,69 @@ class _Base:
 
 @dataclass(frozen=True)
 class EnvConfig(_Base):
-    """Which env, which modes, and how they switch."""
+    """Which env, which modes, and how they switch.
+
+    The modes are a named mode set (`modes`) or a user's table (`mode_table`: parameter -> one entry per
+    mode, `envs/mode_table.py`); with a table, `modes` is "custom". Giving one replaces the other in
+    `replace`; giving both (other than `modes="custom"`) is an error."""
 
     name: str = "pendulum"  # pendulum | ant_reacher
-    modes: str = "torque_sign"  # a mode set of the env (pendulum: stationary, torque_sign, mass)
+    modes: str | None = None  # a named mode set (pendulum: stationary, torque_sign, mass); None: torque_sign
     max_actions: int | None = None  # primitive-action budget per episode (None: the env's own, 1000)
     switch_every: int = 200  # training episodes between mode switches
     schedule: str = "cyclic"  # cyclic | random
+    mode_table: dict[str, tuple] | None = None  # e.g. {"length": (0.5, 1.0)}; None: the named set `modes`
 
     def __post_init__(self) -> None:
         from cohac_jax.envs import ENV_NAMES, SCHEDULES
+        from cohac_jax.envs.mode_table import CUSTOM, NAMED, ModeTableError, resolve
 
         _choice(self, "name", ENV_NAMES)
-        allowed = {
-            "pendulum": ("stationary", "torque_sign", "mass"),
-            "ant_reacher": ("stationary", "torque_sign"),
-        }
-        _choice(self, "modes", allowed[self.name])
+        if self.mode_table is None:
+            if self.modes is None:
+                object.__setattr__(self, "modes", "torque_sign")
+            _choice(self, "modes", tuple(NAMED[self.name]))
+        elif self.modes not in (None, CUSTOM):
+            _fail(
+                "EnvConfig",
+                "modes",
+                self.modes,
+                f"'{CUSTOM}' or unset when mode_table is given (a named set is a table of its own)",
+            )
+        else:
+            object.__setattr__(self, "modes", CUSTOM)
+        try:
+            table = resolve(self.name, self.mode_table, self.modes)
+        except ModeTableError as e:
+            raise ConfigError(str(e)) from None
+        object.__setattr__(self, "_table", table)
+        if self.mode_table is not None:  # stored as given (tuples), JSON-ready through to_dict
+            object.__setattr__(self, "mode_table", {k: _tuples(v) for k, v in self.mode_table.items()})
         if self.max_actions is not None:
             _int(self, "max_actions", 1, 100_000)
         _int(self, "switch_every", 1)
         _choice(self, "schedule", SCHEDULES)
 
     @property
+    def table(self):
+        """The validated `ModeTable` (hashable: the compiled programs' static key for the modes)."""
+        return self._table
+
+    @property
     def n_modes(self) -> int:
-        return {"stationary": 1, "torque_sign": 2, "mass": 3}[self.modes]
+        return self._table.n_modes
+
+    def replace(self, **changes: Any) -> EnvConfig:
+        """A copy with some fields changed; a new `mode_table` replaces the named set and a new `modes` the table."""
+        if "mode_table" in changes and "modes" not in changes:
+            changes["modes"] = None
+        elif "modes" in changes and "mode_table" not in changes:
+            changes["mode_table"] = None
+        return dataclasses.replace(self, **changes)
+
+
+def _tuples(v: Any) -> Any:
+    return tuple(_tuples(x) for x in v) if isinstance(v, (list, tuple)) else v
 
 
 @dataclass(frozen=True)

@@ -39,6 +39,7 @@ from scipy.optimize import linear_sum_assignment
 
 from cohac_jax import metrics as M
 from cohac_jax import results as R
+from cohac_jax.envs.mode_table import n_modes_of, resolve
 
 log = logging.getLogger(__name__)
 
@@ -125,7 +126,6 @@ _TRUE_COLOR = "tab:blue"
 _PRED_COLOR = "tab:orange"
 _WRONG_COLOR = "tab:red"
 _ENV_NAMES = {"pendulum": "Pendulum", "ant_reacher": "Ant Reacher", "ant": "Ant Reacher"}
-_N_MODES_OF_SET = {"stationary": 1, "torque_sign": 2, "mass": 3}
 
 
 def _col(df: pd.DataFrame | None, key: str) -> str | None:
@@ -299,8 +299,8 @@ def _n_modes(cfg: Mapping, res: Results | None = None) -> int:
     modes = _env_of(cfg).get("modes")
     if isinstance(modes, Sequence) and not isinstance(modes, str):
         return max(1, len(modes))
-    if isinstance(modes, str) and modes in _N_MODES_OF_SET:
-        return _N_MODES_OF_SET[modes]
+    if isinstance(modes, str) and n_modes_of(_env_of(cfg)):  # a named set or a user's mode table
+        return n_modes_of(_env_of(cfg))
     if isinstance(_find(cfg, "n_modes"), int):
         return int(_find(cfg, "n_modes"))
     n = 1
@@ -310,6 +310,17 @@ def _n_modes(cfg: Mapping, res: Results | None = None) -> int:
         if c and len(df):
             n = max(n, int(df[c].max()) + 1)
     return n
+
+
+def _mode_label(cfg: Mapping, mode: int) -> str:
+    """'mode 2', or with a user's mode table 'mode 2 (length 1)': the parameters that tell the modes apart."""
+    env = _env_of(cfg)
+    if not isinstance(env.get("mode_table"), Mapping):
+        return f"mode {mode}"
+    try:
+        return f"mode {mode} ({resolve(str(env.get('name', 'pendulum')), env['mode_table']).describe(mode)})"
+    except (ValueError, IndexError):  # a table this version cannot read: the plain label
+        return f"mode {mode}"
 
 
 def _env_title(cfg: Mapping, n_modes: int | None = None) -> str:
@@ -917,7 +928,7 @@ def fig_5_9(preset: Source, out: str | os.PathLike, stat: str = "mean") -> str:
     b = np.atleast_1d(bottom.subplots(1, n, sharey=True))
     for m in range(n):
         success_over_training(b[m], pick.runs, mode=m, stat=stat, legend=m == 0)
-        _panel(b[m], chr(ord("c") + m), f"Success rate in mode {m}")
+        _panel(b[m], chr(ord("c") + m), f"Success rate in {_mode_label(cfg, m)}")
     return _save(fig, out, f"Figure 5.9: CoHAC vs perfect context detector: {_env_title(cfg, n)}", pick.missing)
 
 

@@ -15,6 +15,11 @@ checked strictly: an unknown key is an error that names it and lists the allowed
     detector = { hidden = [128, 128, 128] }
     [smoke]                         # overrides for the smoke variant (same sections)
     protocol = { episodes = 20 }
+
+Modes of one's own: `[env.mode_table]` (one list entry per mode, e.g. `length = [0.5, 1.0]`) in place of
+`modes`; on the command line `--set env.mode_table.length=[0.5,1.0]` (each such override adds a parameter
+to the table it builds, which replaces the preset's named set). A layer (variant, smoke) that gives one of
+`modes` / `mode_table` replaces the other from the layers below it.
 """
 
 from __future__ import annotations
@@ -79,8 +84,18 @@ def _merge(*dicts: dict) -> dict:
     out: dict = {}
     for d in dicts:
         for k, v in d.items():
+            if k == "env" and isinstance(v, dict) and isinstance(out.get(k), dict):
+                out[k] = _without_other_modes(out[k], v)
             out[k] = {**out.get(k, {}), **v} if isinstance(v, dict) and isinstance(out.get(k), dict) else v
     return out
+
+
+def _without_other_modes(below: dict, layer: dict) -> dict:
+    """`below` without the mode definition (`modes` or `mode_table`) that `layer` replaces by giving the other."""
+    for given, other in (("mode_table", "modes"), ("modes", "mode_table")):
+        if given in layer and other not in layer:
+            below = {k: v for k, v in below.items() if k != other}
+    return below
 
 
 def from_dict(name: str, d: dict, smoke: bool = False) -> Preset:
@@ -152,6 +167,9 @@ def parse_override(text: str) -> tuple[str, str, Any]:
         raise ConfigError(f"override '{text}': expected SECTION.FIELD=VALUE, e.g. detector.alpha=0.1")
     key, raw = text.split("=", 1)
     section, field = key.strip().split(".", 1)
+    field, _, param = field.partition(".")  # env.mode_table.length: one parameter of the table
+    if param and (section, field) != ("env", "mode_table"):
+        raise ConfigError(f"override '{text}': only env.mode_table takes a sub-field (env.mode_table.PARAM=[...])")
     if section not in SECTIONS:
         raise ConfigError(f"override '{text}': unknown section '{section}'; allowed: {sorted(SECTIONS)}")
     fields = {f.name for f in dataclasses.fields(SECTIONS[section])}
@@ -163,12 +181,24 @@ def parse_override(text: str) -> tuple[str, str, Any]:
         value = raw
     if isinstance(value, list):
         value = tuple(value)
+    if param:
+        value = {param: value}
     return section, field, value
 
 
 def apply_overrides(cfg: ExperimentConfig, overrides: list[str]) -> ExperimentConfig:
-    """Apply SECTION.FIELD=VALUE overrides; every changed section is validated again."""
+    """Apply SECTION.FIELD=VALUE overrides; every changed section is validated again. `env.mode_table.P=[...]`
+    overrides build one table (starting from the config's own table, if any) that replaces a named set."""
+    tables = []  # (one parameter?, value), applied last and together: a table is checked whole
     for text in overrides:
         section, field, value = parse_override(text)
+        if field == "mode_table":
+            tables.append((text.split("=", 1)[0].count(".") == 2, value))
+            continue
         cfg = cfg.replace(**{section: getattr(cfg, section).replace(**{field: value})})
+    if tables:
+        table = dict(cfg.env.mode_table or {})
+        for one_param, value in tables:
+            table = {**table, **value} if one_param else value
+        cfg = cfg.replace(env=cfg.env.replace(mode_table=table))
     return cfg

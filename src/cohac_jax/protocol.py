@@ -38,6 +38,7 @@ from cohac_jax.agents import AGENTS, Agent, check_agent, make_agent
 from cohac_jax.config import ConfigError, EnvConfig, HacConfig, _Base, _fail, _int
 from cohac_jax.detector import DetectorConfig
 from cohac_jax.envs import make_env, mode_params, mode_schedule
+from cohac_jax.envs.mode_table import ModeTable
 from cohac_jax.hac import TrainState, test_episode, train_episode
 
 PyTree = Any
@@ -231,14 +232,15 @@ def training_modes(cfg: ExperimentConfig) -> np.ndarray:
 # ----------------------------------------------------------------------------------------------
 # Compiled programs
 # ----------------------------------------------------------------------------------------------
-def _params(agent: Agent, mode_set: str, modes: jax.Array) -> PyTree:
+def _params(agent: Agent, mode_set: str | ModeTable, modes: jax.Array) -> PyTree:
     table = agent.hac.env.mode_table(mode_set)
     return jax.vmap(lambda m: mode_params(table, m))(modes)
 
 
 @partial(jax.jit, static_argnums=(0, 1, 2), donate_argnums=(3,))
-def train_chunk(agent: Agent, mode_set: str, n_envs: int, state: TrainState, modes: jax.Array):
-    """Training episodes of every run: `modes` (runs, n) is each episode's mode. Metrics (n, runs, ...).
+def train_chunk(agent: Agent, mode_set: str | ModeTable, n_envs: int, state: TrainState, modes: jax.Array):
+    """Training episodes of every run: `modes` (runs, n) is each episode's mode of `mode_set` (a named set or a
+    `ModeTable`: `EnvConfig.table`). Metrics (n, runs, ...).
 
     `n_envs` episodes at a time per run (n a multiple of it; each group of n_envs shares one mode)."""
 
@@ -253,7 +255,13 @@ def train_chunk(agent: Agent, mode_set: str, n_envs: int, state: TrainState, mod
 
 @partial(jax.jit, static_argnums=(0, 1, 2, 3, 4))
 def test_phase(
-    agent: Agent, mode_set: str, n_modes: int, per_mode: int, parallel: bool, state: TrainState, keys: jax.Array
+    agent: Agent,
+    mode_set: str | ModeTable,
+    n_modes: int,
+    per_mode: int,
+    parallel: bool,
+    state: TrainState,
+    keys: jax.Array,
 ):
     """One test phase: `per_mode` greedy episodes in each mode, for every run. `keys` (runs, 2).
 
@@ -371,11 +379,11 @@ def run_chunk(
     runs mesh like the state, and the compiled program runs on every device of it."""
     if chunk.kind == "train":
         chunk_modes = shard(jnp.asarray(modes[:, chunk.start : chunk.start + chunk.n]), sharding)
-        state, m = train_chunk(agent, cfg.env.modes, cfg.protocol.envs_per_run, state, chunk_modes)
+        state, m = train_chunk(agent, cfg.env.table, cfg.protocol.envs_per_run, state, chunk_modes)
     else:
         p = cfg.protocol
         keys = shard(test_keys(cfg, chunk.n), sharding)
-        m = test_phase(agent, cfg.env.modes, cfg.env.n_modes, p.test_episodes_per_mode, parallel_tests(p), state, keys)
+        m = test_phase(agent, cfg.env.table, cfg.env.n_modes, p.test_episodes_per_mode, parallel_tests(p), state, keys)
     return state, jax.tree_util.tree_map(np.asarray, jax.device_get(m))
 
 
@@ -539,6 +547,7 @@ def run(
         agent=cfg.agent,
         env=cfg.env.name,
         modes=cfg.env.modes,
+        **({"mode_table": cfg.env.table.to_dict()} if cfg.env.mode_table is not None else {}),
         seeds=list(cfg.seeds),
         device=jax.devices()[0].device_kind,
         devices=1 if sharding is None else sharding.mesh.size,

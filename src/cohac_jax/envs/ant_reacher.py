@@ -23,25 +23,31 @@ cone removes it but makes MJX about 4x slower and compile about 5x longer on a C
 Task. obs = qpos (15) ++ qvel (14). One action = `frame_skip` (15) `mjx.step` calls (0.3 s). End goal =
 torso (x, y, z); subgoal = [x, y, min(z, 1), clip(vx, +-3), clip(vy, +-3)]. Test end goals are drawn
 from the training goal space, as in HAC's ant reacher (its `goal_space_test` equals `goal_space_train`).
-Modes ("torque_sign"): the action is multiplied by a per-motor sign; with symmetric ctrlrange this is
-the same as negating the actuator gear, and it keeps the mjx.Model untouched (swapping model fields
-under vmap needs care with MJX's static fields).
+Modes (a `ModeTable`): `torque_sign` and `leg_sign` multiply the action by a per-motor sign; with symmetric
+ctrlrange this is the same as negating the actuator gear, and it keeps the mjx.Model untouched. `mass_scale`,
+`friction` and `gravity` change the model: each mode's MuJoCo model is edited on the host and `mj_setConst`
+recomputes what depends on it (subtree masses, inverse weights, actuator acc0); the mjx.Model leaves that
+differ from the base model in some mode ride in `AntParams` and replace the base leaves inside `step` (a
+traced swap: no recompile, and MJX's static fields never pass through vmap).
 """
 
 from __future__ import annotations
 
+import copy
 import functools
 import importlib.util
 import pathlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import jax
 import jax.numpy as jnp
 import mujoco
+import numpy as np
 from flax import struct
 from mujoco import mjx
 
 from cohac_jax.envs.base import Box, Env
+from cohac_jax.envs.mode_table import PARAMS, ModeTable
 
 # HAC's start pose: torso at 0.55 m, upright, legs bent (hip, ankle) x 4 in actuator-joint order.
 INIT_Z = 0.55
@@ -121,12 +127,53 @@ def build_mjx_model(timestep: float = 0.02, gear: float = 16.0) -> mjx.Model:
 @struct.dataclass
 class AntParams:
     action_sign: jax.Array  # (8,) per-motor sign applied to the clipped action
+    model_fields: tuple[jax.Array, ...] = ()  # mjx.Model leaves this mode swaps in (see `mode_model_leaves`)
+    model_leaf_index: tuple[int, ...] = struct.field(pytree_node=False, default=())  # their leaf positions
 
 
-MODE_SETS: dict[str, tuple[float, ...]] = {
-    "stationary": (1.0,),
-    "torque_sign": (1.0, -1.0),  # normal, inverted torques
-}
+def actuator_legs(model: mujoco.MjModel) -> np.ndarray:
+    """Leg (0 to 3) of each actuator: hip_k and ankle_k drive leg k (`mode_table.LEGS`)."""
+    return np.asarray([int(model.joint(model.actuator_trnid[i, 0]).name.split("_")[-1]) - 1 for i in range(model.nu)])
+
+
+def edit_model(model: mujoco.MjModel, mass_scale: float, friction: float, gravity: float) -> mujoco.MjModel:
+    """A copy of `model` with one mode's physics, its derived constants recomputed (mj_setConst)."""
+    m = copy.deepcopy(model)
+    ant = m.body_rootid == m.body("torso").id  # the ant's bodies (walls and world are static)
+    m.body_mass[ant] *= mass_scale
+    m.body_inertia[ant] *= mass_scale  # a uniform density change: inertia scales with the mass
+    m.geom_friction[:, 0] = friction  # a contact takes the larger of its two geoms' friction: every geom gets it
+    m.opt.gravity[:] = (0.0, 0.0, -gravity)
+    mujoco.mj_setConst(m, mujoco.MjData(m))
+    return m
+
+
+MODEL_PARAMS = ("mass_scale", "friction", "gravity")  # the parameters that edit the model (the rest: signs)
+
+
+@functools.lru_cache(maxsize=32)
+def mode_model_leaves(timestep: float, gear: float, table: ModeTable) -> tuple[tuple[int, ...], tuple[np.ndarray, ...]]:
+    """(leaf positions, leaves stacked over modes) of the mjx.Model leaves that some mode of `table` changes;
+    empty for a table that keeps the model's physics in every mode (every named set: programs unchanged)."""
+    defaults = tuple(PARAMS["ant_reacher"][k].default for k in MODEL_PARAMS)
+    per_mode = list(zip(*(table.column(k) for k in MODEL_PARAMS), strict=True))
+    if all(v == defaults for v in per_mode):
+        return (), ()
+    base_leaves, treedef = jax.tree_util.tree_flatten(build_mjx_model(timestep, gear))
+    base_leaves = [np.asarray(x) for x in base_leaves]
+    stacked = []
+    for values in per_mode:
+        if values == defaults:
+            stacked.append(base_leaves)
+            continue
+        with jax.ensure_compile_time_eval():  # may run inside a jit trace: concrete arrays, not tracers
+            model = mjx.put_model(edit_model(build_mj_model(timestep, gear), *values), impl="jax")
+        leaves, td = jax.tree_util.tree_flatten(model)
+        if td != treedef:  # a static (non-array) field changed: one program cannot swap it
+            raise RuntimeError(f"ant_reacher: mode {values} of {MODEL_PARAMS} changes a static MJX field")
+        stacked.append([np.asarray(x) for x in leaves])
+    index = tuple(j for j in range(len(base_leaves)) if any(not np.array_equal(m[j], base_leaves[j]) for m in stacked))
+    return index, tuple(np.stack([m[j] for m in stacked]) for j in index)
 
 
 @dataclass(frozen=True)
@@ -141,7 +188,6 @@ class AntReacher(Env):
     end_goal_space: Box = Box((-9.5, -9.5, 0.45), (9.5, 9.5, 0.55))
     end_goal_thresholds: tuple[float, ...] = (0.5, 0.5, 0.2)
     subgoal_thresholds: tuple[float, ...] = (0.5, 0.5, 0.2, 0.5, 0.5)
-    mode_sets: tuple[str, ...] = field(default=tuple(MODE_SETS))
 
     # --- model ----------------------------------------------------------------------------
     @property
@@ -157,15 +203,29 @@ class AntReacher(Env):
         return N_QPOS + N_QVEL
 
     # --- modes ----------------------------------------------------------------------------
-    def mode_table(self, mode_set: str) -> AntParams:
-        self.check_mode_set(mode_set)
-        signs = jnp.asarray(MODE_SETS[mode_set], jnp.float32)
-        return AntParams(action_sign=jnp.repeat(signs[:, None], N_ACT, axis=1))
+    def build_mode_table(self, table: ModeTable) -> AntParams:
+        sign = np.asarray(table.column("torque_sign"), np.float32)[:, None]
+        leg_sign = np.asarray(table.column("leg_sign"), np.float32)[:, actuator_legs(self.mj_model)]
+        index, fields = mode_model_leaves(self.timestep, self.gear, table)
+        return AntParams(
+            action_sign=jnp.asarray(sign * leg_sign, jnp.float32),
+            model_fields=tuple(jnp.asarray(f) for f in fields),
+            model_leaf_index=index,
+        )
+
+    def model_of(self, params: AntParams) -> mjx.Model:
+        """One mode's mjx.Model: the base model with the mode's swapped leaves (traced under vmap)."""
+        if not params.model_leaf_index:
+            return self.mjx_model
+        leaves, treedef = jax.tree_util.tree_flatten(self.mjx_model)
+        for j, v in zip(params.model_leaf_index, params.model_fields, strict=True):
+            leaves[j] = v
+        return jax.tree_util.tree_unflatten(treedef, leaves)
 
     # --- dynamics -------------------------------------------------------------------------
-    def make_state(self, qpos: jax.Array, qvel: jax.Array) -> mjx.Data:
-        """An mjx.Data at (qpos, qvel) with all derived quantities computed (mjx.forward)."""
-        m = self.mjx_model
+    def make_state(self, qpos: jax.Array, qvel: jax.Array, params: AntParams | None = None) -> mjx.Data:
+        """An mjx.Data at (qpos, qvel) with all derived quantities computed (mjx.forward), in `params`'s mode."""
+        m = self.mjx_model if params is None else self.model_of(params)
         d = mjx.make_data(m, impl="jax")
         d = d.replace(qpos=jnp.asarray(qpos, d.qpos.dtype), qvel=jnp.asarray(qvel, d.qvel.dtype))
         return mjx.forward(m, d)
@@ -185,10 +245,10 @@ class AntReacher(Env):
 
             xy, _ = jax.lax.while_loop(too_close, redraw, (xy, k_retry))
         qpos = jnp.concatenate([xy, jnp.array((INIT_Z, *INIT_QUAT, *INIT_JOINTS), jnp.float32)])
-        return self.make_state(qpos, jnp.zeros((N_QVEL,), jnp.float32))
+        return self.make_state(qpos, jnp.zeros((N_QVEL,), jnp.float32), params)
 
     def step(self, params: AntParams, state: mjx.Data, action: jax.Array) -> mjx.Data:
-        m = self.mjx_model
+        m = self.model_of(params)
         ctrl = params.action_sign * jnp.clip(action, -1.0, 1.0)
         d = state.replace(ctrl=ctrl.astype(state.ctrl.dtype))
         d, _ = jax.lax.scan(lambda d, _: (mjx.step(m, d), None), d, None, length=self.frame_skip)

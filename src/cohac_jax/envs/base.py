@@ -3,7 +3,8 @@
 An env is a small static Python object (hashable, so it can close over jitted code) whose methods
 are pure functions of explicit pytrees: `params` (one mode's physics parameters), `state` (the
 simulator state) and keys. Mode switching is a parameter swap: `params = mode_params(table, mode)`
-with a traced `mode`, so changing modes never recompiles.
+with a traced `mode`, so changing modes never recompiles. A mode table comes from a named mode set or a
+user's `ModeTable` (`envs/mode_table.py`).
 """
 
 from __future__ import annotations
@@ -15,6 +16,8 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from cohac_jax.envs.mode_table import NAMED, ModeTable, resolve
 
 Array = jax.Array
 PyTree = Any
@@ -79,7 +82,6 @@ class Env(abc.ABC):
     end_goal_thresholds: tuple[float, ...]
     subgoal_thresholds: tuple[float, ...]
     max_actions: int
-    mode_sets: tuple[str, ...]
 
     def __post_init__(self) -> None:
         """Checks of the settings a user may change on an env dataclass (thresholds, budget)."""
@@ -113,12 +115,29 @@ class Env(abc.ABC):
         return self.subgoal_space.dim
 
     # --- modes ----------------------------------------------------------------------------
-    @abc.abstractmethod
-    def mode_table(self, mode_set: str) -> PyTree:
-        """Physics parameters stacked over modes: every leaf has leading axis n_modes."""
+    def mode_table(self, mode_set: str | ModeTable) -> PyTree:
+        """Physics parameters stacked over modes (every leaf has leading axis n_modes), of a named mode set or
+        of a validated user table."""
+        return self.build_mode_table(self.table_of(mode_set))
 
-    def n_modes(self, mode_set: str) -> int:
-        return int(jax.tree_util.tree_leaves(self.mode_table(mode_set))[0].shape[0])
+    @abc.abstractmethod
+    def build_mode_table(self, table: ModeTable) -> PyTree:
+        """The env's parameter pytree of a validated table."""
+
+    def table_of(self, mode_set: str | ModeTable) -> ModeTable:
+        if isinstance(mode_set, ModeTable):
+            if mode_set.env != self.name:
+                raise ValueError(f"env '{self.name}': mode table is for env '{mode_set.env}'")
+            return mode_set
+        self.check_mode_set(mode_set)
+        return resolve(self.name, named=mode_set)
+
+    def n_modes(self, mode_set: str | ModeTable) -> int:
+        return self.table_of(mode_set).n_modes
+
+    @property
+    def mode_sets(self) -> tuple[str, ...]:
+        return tuple(NAMED[self.name])
 
     def check_mode_set(self, mode_set: str) -> None:
         if mode_set not in self.mode_sets:

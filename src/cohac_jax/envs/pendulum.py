@@ -10,13 +10,14 @@ exactly as MuJoCo's default Euler integrator does with its implicit damping term
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import jax
 import jax.numpy as jnp
 from flax import struct
 
 from cohac_jax.envs.base import Box, Env
+from cohac_jax.envs.mode_table import ModeTable
 
 
 @struct.dataclass
@@ -32,25 +33,6 @@ class PendulumParams:
 class PendulumState:
     theta: jax.Array
     theta_dot: jax.Array
-
-
-def _params(mass, torque_sign) -> PendulumParams:
-    n = len(mass)
-    f = lambda v: jnp.full((n,), v, jnp.float32)
-    return PendulumParams(
-        mass=jnp.asarray(mass, jnp.float32),
-        length=f(0.5),
-        damping=f(0.1),
-        gravity=f(9.81),
-        torque_sign=jnp.asarray(torque_sign, jnp.float32),
-    )
-
-
-MODE_SETS = {
-    "stationary": ((1.0,), (1.0,)),
-    "torque_sign": ((1.0, 1.0), (1.0, -1.0)),  # thesis 5.1.1: the second mode inverts the actions
-    "mass": ((1.0, 0.1, 50.0), (1.0, 1.0, 1.0)),  # thesis 5.1.1: three masses
-}
 
 
 def wrap_angle(theta: jax.Array) -> jax.Array:
@@ -69,15 +51,14 @@ class Pendulum(Env):
     end_goal_space: Box = Box((-0.2793, -0.6), (0.2793, 0.6))
     end_goal_thresholds: tuple[float, ...] = (0.16581, 0.6)
     subgoal_thresholds: tuple[float, ...] = (0.16581, 0.6)
-    mode_sets: tuple[str, ...] = field(default=tuple(MODE_SETS))
 
     @property
     def obs_dim(self) -> int:
         return 3
 
-    def mode_table(self, mode_set: str) -> PendulumParams:
-        self.check_mode_set(mode_set)
-        return _params(*MODE_SETS[mode_set])
+    def build_mode_table(self, table: ModeTable) -> PendulumParams:
+        # every parameter is a float32 column over modes (the named sets: the same arrays as before tables)
+        return PendulumParams(**{k: jnp.asarray(v, jnp.float32) for k, v in table.columns})
 
     def reset(self, params, key, goal=None) -> PendulumState:
         k1, k2 = jax.random.split(key)

@@ -73,17 +73,18 @@ def ant_setting(mass_scale: float, friction: float, gravity: float, episodes: in
 
 
 def pendulum_extremes(actions: int) -> list[dict]:
+    import jax
     import jax.numpy as jnp
 
-    from cohac_jax.envs import Pendulum, mode_params
-    from cohac_jax.envs.mode_table import resolve
+    from cohac_jax.envs import Pendulum
+    from cohac_jax.envs.pendulum import PendulumParams
 
     env, out = Pendulum(), []
     for length, gravity, mass in ((0.01, 100.0, 0.01), (0.01, 100.0, 1000.0), (10.0, 0.0, 0.01), (0.001, 100.0, 1.0)):
-        # (0.001, 100): beyond the allowed length, dt^2 g / l = 0.4: still stable, an order from the limit
-        table = resolve("pendulum", {"length": [length], "gravity": [gravity], "mass": [mass]})
-        p = mode_params(env.build_mode_table(table), 0)
-        s, top = env.reset(p, __import__("jax").random.PRNGKey(0)), 0.0
+        # (0.001, 100): beyond the allowed length (built directly, not through the checked table)
+        f = lambda v: jnp.asarray(v, jnp.float32)
+        p = PendulumParams(mass=f(mass), length=f(length), damping=f(0.1), gravity=f(gravity), torque_sign=f(1.0))
+        s, top = env.reset(p, jax.random.PRNGKey(0)), 0.0
         for k in range(actions):
             s = env.step(p, s, jnp.array([2.0 if (k // 25) % 2 else -2.0]))
             top = max(top, abs(float(s.theta_dot)))
@@ -105,15 +106,16 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=8)
     ap.add_argument("--actions", type=int, default=200)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--parts", default="ant,pendulum", help="comma-separated: ant, pendulum")
     ap.add_argument("--out", default=None)
     a = ap.parse_args()
-    t = time.time()
-    rows = [ant_setting(*s, a.episodes, a.actions, a.seed) for s in ANT_SETTINGS]
+    t, parts = time.time(), a.parts.split(",")
+    rows = [ant_setting(*s, a.episodes, a.actions, a.seed) for s in ANT_SETTINGS] if "ant" in parts else []
     for r in rows:
-        print(json.dumps(r))
-    pend = pendulum_extremes(a.actions)
+        print(json.dumps(r), flush=True)
+    pend = pendulum_extremes(a.actions) if "pendulum" in parts else []
     for r in pend:
-        print(json.dumps(r))
+        print(json.dumps(r), flush=True)
     res = {
         "command": " ".join(
             [

@@ -188,12 +188,13 @@ def test_every_agent_compiles_for_a_four_mode_table(agent):
     state = jax.eval_shape(lambda: protocol.init_state(a, cfg))
     modes = jnp.asarray(protocol.training_modes(cfg))
     assert sorted(set(np.asarray(modes).ravel().tolist())) == [0, 1, 2, 3]
-    out_state, m = jax.eval_shape(lambda s, md: protocol.train_chunk(a, cfg.env.table, 1, s, md), state, modes)
-    assert m["success"].shape == (8, 2)
+    # the chunk and phase shapes of `test_four_mode_table_end_to_end`'s run, so its cohac programs reuse these traces
+    out_state, m = jax.eval_shape(lambda s, md: protocol.train_chunk(a, cfg.env.table, 1, s, md), state, modes[:, :4])
+    assert m["success"].shape == (4, 2)
     t = jax.eval_shape(
-        lambda s, k: protocol.test_phase(a, cfg.env.table, 4, 3, False, s, k), state, protocol.test_keys(cfg, 0)
+        lambda s, k: protocol.test_phase(a, cfg.env.table, 4, 1, False, s, k), state, protocol.test_keys(cfg, 0)
     )
-    assert t["success"].shape == (4, 3, 2)
+    assert t["success"].shape == (4, 1, 2)
     if agent in ("oracle", "onehot"):  # these see the true mode: their shapes follow the table
         assert a.wiring.n_modes == 4
 
@@ -211,6 +212,12 @@ def test_four_mode_table_end_to_end(tmp_path):
     assert stored["env"]["modes"] == "custom" and stored["env"]["mode_table"]["length"] == [0.5, 0.5, 1.0, 1.0]
     assert n_modes_of(stored["env"]) == 4 and res["summary"]["mode_table"]["length"] == [0.5, 0.5, 1.0, 1.0]
     assert resolve("pendulum", stored["env"]["mode_table"]) == cfg.env.table
+    from cohac_jax.checkpoint import Checkpointer
+
+    ckpt = Checkpointer(str(out / "checkpoints"))
+    _, meta = ckpt.restore(ckpt.latest(), res["state"], fingerprint(cfg.to_dict()))
+    ckpt.close()
+    assert meta["mode_table"] == cfg.env.table.to_dict()  # the checkpoint carries the resolved table
     with pytest.raises(protocol.RunDirError, match="different config"):  # the table is part of the fingerprint
         other = cfg.replace(env=cfg.env.replace(mode_table={**FOUR, "length": [0.5, 0.5, 1.0, 2.0]}))
         protocol.run(other, out=str(out), resume=True, progress=False)

@@ -529,7 +529,8 @@ def run(
                 bar.set_postfix(test_succ=f"{m['success'].mean():.2f}")
             store.flush()
             if ckpt is not None and ((k + 1) % checkpoint_every == 0 or k == len(chunks) - 1):
-                ckpt.save(k, state, {"chunk": k, "fingerprint": fp})
+                # the resolved mode table rides along: a checkpoint alone tells which physics its agents met
+                ckpt.save(k, state, {"chunk": k, "fingerprint": fp, "mode_table": cfg.env.table.to_dict()})
             if on_chunk is not None:
                 on_chunk(k, c, m)
     finally:

@@ -340,6 +340,44 @@ def bench(
             atomic_write_json(json_out, records)
 
 
+@app.command("detector-bench")
+def detector_bench(
+    streams: Annotated[
+        list[str] | None, typer.Option(help="ENV/MODES:POLICY, repeatable (policies: random, scripted, trained)")
+    ] = None,
+    setting: Annotated[
+        list[str] | None,
+        typer.Option(help="LABEL:FIELD=VALUE[,...] over the defaults, or 'defaults' / 'thesis' (repeatable)"),
+    ] = None,
+    seeds: Annotated[
+        str, typer.Option(help="stream seeds, A-B or a list (report on 100-119, tune on others)")
+    ] = "100-119",
+    policy: Annotated[str | None, typer.Option(help="results directory of a trained agent (policy 'trained')")] = None,
+    switch_every: Annotated[int | None, typer.Option(help="episodes per mode block (default per policy)")] = None,
+    blocks: Annotated[int, typer.Option(help="mode blocks per stream")] = 6,
+    arms: Annotated[str, typer.Option(help="known (modes known) and/or open (max 5 modules, unknown)")] = "known,open",
+    cache: Annotated[str, typer.Option(help="stream cache directory")] = "runs/detector_bench",
+    json_out: Annotated[str | None, typer.Option("--json", help="write the records (a JSON list) here")] = None,
+) -> None:
+    """The context detector alone on cached streams of primitive transitions: accuracy, delays, spawns."""
+    from cohac_jax import detector_bench as B
+    from cohac_jax.config import ConfigError
+    from cohac_jax.results import atomic_write_json
+
+    try:
+        specs = [
+            B.StreamSpec.parse(s, policy, switch_every=switch_every, blocks=blocks)
+            for s in (streams or list(B.DEFAULT_STREAMS))
+        ]
+        settings = dict(B.parse_setting(t) for t in (setting or ["defaults", "thesis"]))
+        records = B.run(specs, settings, B.parse_seeds(seeds), tuple(arms.split(",")), cache, typer.echo)
+    except ConfigError as e:
+        _fail(str(e))
+    typer.echo(B.table(records))
+    if json_out:
+        atomic_write_json(json_out, records)
+
+
 @app.command()
 def run(
     out: Annotated[str | None, typer.Option(help="results directory (default: runs/quick-<time>)")] = None,

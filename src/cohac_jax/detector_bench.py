@@ -1,0 +1,641 @@
+"""The context detector alone on recorded streams of primitive transitions: a CPU benchmark in minutes.
+
+    cohac detector-bench --streams pendulum/torque_sign:scripted --seeds 100-119 --json runs/bench.json
+
+A *stream* is what a detector sees during training: primitive transitions (obs, action, next_obs) with
+episode ends and the true mode, from a behaviour policy, in the protocol's shape (episodes of their real
+lengths, the mode changing every `switch_every` episodes, `blocks` mode blocks). Policies:
+
+  random    uniform random actions (every episode runs its whole budget);
+  scripted  the pendulum's energy-shaping + PD controller (it knows the mode, like a trained CoHAC module),
+            with HAC's level-0 exploration (Gaussian noise 0.1 x half range, a random action with prob 0.2);
+  trained   rollouts of a trained agent's level stack from a results directory's newest checkpoint
+            (`--policy DIR`), with its training exploration; the moduled level uses module min(mode, M - 1).
+
+Streams are generated once per (spec, seed) and cached on disk (`cache_dir`), so settings are compared on
+the same transitions. The detector is the tracker `make_agent` builds for a detector config (any kind), run
+with its own jitted `observe` / `maybe_update` exactly as `hac.collect` calls them, vmapped over settings x
+seeds: settings that differ only in traced hyper-parameters share one program.
+
+Every setting runs in two arms: `known` (max_modules = known_modes = the stream's modes, as fig5_3) and
+`open` (max_modules = 5, known_modes unset, thesis 5.4.1). Metrics per (setting, seed), from the trace of the
+active module after every valid step:
+  matched accuracy (Hungarian), switch delay in windows (median and max over the stream's mode changes;
+  inf where the new mode is never shown), premature spawns (a module first used inside a mode block whose
+  mode already has one: the initial module belongs to the first block's mode), modules used, false switches
+  per 10^5 steps (`metrics.false_switches`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import time
+from dataclasses import dataclass
+from functools import partial
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cohac_jax import metrics
+from cohac_jax.config import ConfigError, HacConfig, _fail, _int
+from cohac_jax.detector import HYPER_FIELDS, DetectorConfig
+from cohac_jax.envs import make_env, mode_params, mode_schedule, within
+
+PyTree = Any
+POLICIES = ("random", "scripted", "trained")
+ARMS = ("known", "open")
+OPEN_MAX_MODULES = 5
+PAD = 10_000  # stream lengths are padded to a multiple of this
+STREAM_VERSION = 2  # bump when stream generation changes: old cache files are then ignored
+# Today's readings and values of the thesis's detector (the label "thesis"), as changes to DetectorConfig().
+THESIS: dict[str, Any] = {}
+DEFAULT_STREAMS = ("pendulum/torque_sign:random", "pendulum/torque_sign:scripted", "pendulum/mass:scripted")
+
+
+# ----------------------------------------------------------------------------------------------
+# Streams
+# ----------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class StreamSpec:
+    """One stream family; a seed picks one stream of it."""
+
+    env: str = "pendulum"
+    modes: str = "torque_sign"
+    policy: str = "random"
+    switch_every: int | None = None  # None: enough episodes for ~2 x 10^4 steps per block (see `episodes_per_block`)
+    blocks: int = 6
+    schedule: str | None = None  # None: cyclic for 2 modes, random for more
+    policy_dir: str | None = None  # results directory of the trained policy
+    max_actions: int | None = None  # episode budget (None: the env's, 1000; a trained policy: its own)
+
+    def __post_init__(self) -> None:
+        from cohac_jax.config import EnvConfig
+
+        EnvConfig(name=self.env, modes=self.modes)  # validates env and mode set
+        if self.policy not in POLICIES:
+            _fail("StreamSpec", "policy", self.policy, f"one of {list(POLICIES)}")
+        if self.policy == "scripted" and self.env != "pendulum":
+            _fail("StreamSpec", "policy", self.policy, "random or trained for the ant (the script is the pendulum's)")
+        if self.policy == "trained" and not self.policy_dir:
+            _fail("StreamSpec", "policy_dir", self.policy_dir, "a results directory (--policy DIR) for 'trained'")
+        if self.switch_every is not None:
+            _int(self, "switch_every", 1)
+        _int(self, "blocks", 2)
+        if self.max_actions is not None:
+            _int(self, "max_actions", 1, 100_000)
+
+    @classmethod
+    def parse(cls, text: str, policy_dir: str | None = None, **kw: Any) -> StreamSpec:
+        """'pendulum/torque_sign:scripted' -> a spec."""
+        try:
+            where, policy = text.split(":")
+            env, modes = where.split("/")
+        except ValueError:
+            raise ConfigError(
+                f"stream '{text}': expected ENV/MODES:POLICY, e.g. pendulum/torque_sign:scripted"
+            ) from None
+        return cls(env=env, modes=modes, policy=policy, policy_dir=policy_dir if policy == "trained" else None, **kw)
+
+    @property
+    def name(self) -> str:
+        return f"{self.env}/{self.modes}:{self.policy}"
+
+    @property
+    def n_modes(self) -> int:
+        return {"stationary": 1, "torque_sign": 2, "mass": 3}[self.modes]
+
+    @property
+    def order(self) -> str:
+        return self.schedule or ("cyclic" if self.n_modes <= 2 else "random")
+
+    def episodes_per_block(self) -> int:
+        if self.switch_every is not None:
+            return self.switch_every
+        # random actions run whole 1000-step episodes; a competent policy's last a few hundred steps
+        return {"random": 20, "scripted": 60, "trained": 60}[self.policy]
+
+    def key(self) -> str:
+        d = dataclasses.asdict(self)
+        d.update(version=STREAM_VERSION, switch_every=self.episodes_per_block(), schedule=self.order)
+        if self.policy_dir:  # the policy is the newest checkpoint: name it by its config and step
+            d["policy_dir"] = _policy_id(self.policy_dir)
+        return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
+
+
+@dataclass
+class Stream:
+    """Flat per-seed streams padded to one length: leaves (seeds, steps, ...)."""
+
+    obs: np.ndarray
+    action: np.ndarray
+    next_obs: np.ndarray
+    valid: np.ndarray  # bool: a real step (False: padding)
+    end: np.ndarray  # bool: the last step of an episode
+    mode: np.ndarray  # int32: the true mode (-1 on padding)
+    seeds: tuple[int, ...]
+
+
+def _scripted_action(params, obs, key, noise: float = 0.1, random_prob: float = 0.2):
+    """Energy shaping toward the upright rest energy + gravity-compensated PD near the top (as in
+    experiments/pendulum_physics_check.py, gains of its 1 kg case, scaled with the mass), then HAC's
+    level-0 exploration. Knows the mode's physics, like a trained module of that mode."""
+    dt = 0.02
+    th, w = jnp.arctan2(obs[1], obs[0]), obs[2]
+    inertia = params.mass * params.length**2
+    mgl = params.mass * params.gravity * params.length
+    w_mid = w + 0.5 * dt * (mgl * jnp.sin(th) - params.damping * w) / inertia
+    e_err = 0.5 * inertia * w**2 + mgl * (jnp.cos(th) - 1.0)
+    u_swing = -5.0 / params.mass * e_err * w_mid + params.damping * w_mid
+    kp, kd = inertia * 100.0, 2.0 * inertia * 0.8 * 10.0
+    u_pd = -mgl * jnp.sin(th) - kp * th - (kd - params.damping) * w
+    u = jnp.where(jnp.abs(th) < 0.5, u_pd, u_swing) * params.torque_sign
+    k1, k2, k3 = jax.random.split(key, 3)
+    u = u + noise * 2.0 * jax.random.normal(k1)
+    u = jnp.where(jax.random.uniform(k2) < random_prob, jax.random.uniform(k3, (), minval=-2.0, maxval=2.0), u)
+    return jnp.clip(u, -2.0, 2.0)[None]
+
+
+@partial(jax.jit, static_argnums=(0, 1))
+def _rollouts(env, policy: str, table, modes: jax.Array, key: jax.Array):
+    """One seed's episodes with a random or scripted policy: leaves (episodes, max_actions, ...)."""
+    T, thr = env.max_actions, jnp.asarray(env.end_goal_thresholds, jnp.float32)
+
+    def episode(mode, k):
+        params = mode_params(table, mode)
+        kg, kr, ks = jax.random.split(k, 3)
+        goal = env.sample_end_goal(kg)
+        state = env.reset(params, kr, goal)
+
+        def step(carry, kt):
+            state, done = carry
+            obs = env.observe(state)
+            if policy == "random":
+                a = env.action_space.sample(kt)
+            else:
+                a = _scripted_action(params, obs, kt)
+            nxt = env.step(params, state, a)
+            o2 = env.observe(nxt)
+            hit = within(env.project_end_goal(o2), goal, thr)
+            return (nxt, done | hit), (obs, a, o2, ~done, hit & ~done)
+
+        _, out = jax.lax.scan(step, (state, jnp.zeros((), bool)), jax.random.split(ks, T))
+        return out
+
+    return jax.vmap(episode)(modes, jax.random.split(key, modes.shape[0]))
+
+
+def _policy_id(policy_dir: str) -> str:
+    from cohac_jax.checkpoint import Checkpointer
+
+    with open(os.path.join(policy_dir, "config.json")) as f:
+        cfg = json.load(f)
+    step = Checkpointer(os.path.join(policy_dir, "checkpoints")).latest()
+    if step is None:
+        raise ConfigError(f"--policy {policy_dir}: no checkpoint in {policy_dir}/checkpoints")
+    return f"{hashlib.sha256(json.dumps(cfg, sort_keys=True).encode()).hexdigest()[:16]}@{step}"
+
+
+def load_policy(policy_dir: str):
+    """(agent, batched TrainState, config) of a results directory's newest checkpoint."""
+    from cohac_jax import protocol
+    from cohac_jax.checkpoint import Checkpointer, fingerprint
+
+    cfg = _config_from_dict(_read_json(os.path.join(policy_dir, "config.json")))
+    agent = protocol.build_agent(cfg)
+    like = protocol.init_state(agent, cfg)
+    ck = Checkpointer(os.path.join(policy_dir, "checkpoints"))
+    step = ck.latest()
+    if step is None:
+        raise ConfigError(f"--policy {policy_dir}: no checkpoint in {policy_dir}/checkpoints")
+    state, _ = ck.restore(step, like, fingerprint(cfg.to_dict()))
+    ck.close()
+    return agent, state, cfg
+
+
+def _config_from_dict(d: dict):
+    """The ExperimentConfig a results directory's config.json was written from."""
+    from cohac_jax.config import EnvConfig
+    from cohac_jax.protocol import ExperimentConfig, ProtocolConfig
+
+    sections = dict(env=EnvConfig, hac=HacConfig, detector=DetectorConfig, protocol=ProtocolConfig)
+    return ExperimentConfig(
+        **{k: cls(**d[k]) for k, cls in sections.items()},
+        agent=d["agent"],
+        seeds=tuple(d["seeds"]),
+        moduled_level=d["moduled_level"],
+        population=tuple(d["population"]),
+    )
+
+
+def _read_json(path: str) -> dict:
+    if not os.path.exists(path):
+        raise ConfigError(f"{path} not found: --policy must be a results directory of `cohac train`")
+    with open(path) as f:
+        return json.load(f)
+
+
+@dataclass(frozen=True)
+class _Recorder:
+    """A `hac.Tracker` that learns nothing: it hands the moduled level module min(mode, n_modules - 1) and
+    records every primitive transition the episode loop shows it."""
+
+    n_modules: int
+    window: int  # = the episode budget (the loop never asks it to close a window: learn_tracker=False)
+    od: int  # obs dim
+    ad: int  # action dim
+
+    def init(self, mode: jax.Array) -> dict:
+        z = lambda d: jnp.zeros((self.window, d), jnp.float32)
+        return dict(mode=mode, count=jnp.zeros((), jnp.int32), obs=z(self.od), action=z(self.ad), next_obs=z(self.od))
+
+    def observe(self, s, obs, action, next_obs, valid=True, record=True):
+        pos = jnp.where(valid, s["count"], self.window)
+        put = lambda x, v: x.at[pos].set(v, mode="drop")
+        return dict(
+            mode=s["mode"],
+            count=s["count"] + jnp.asarray(valid, jnp.int32),
+            obs=put(s["obs"], obs),
+            action=put(s["action"], action),
+            next_obs=put(s["next_obs"], next_obs),
+        )
+
+    def window_full(self, s):
+        return jnp.zeros((), bool)
+
+    def update(self, s, key):
+        return s
+
+    def active(self, s):
+        return jnp.minimum(s["mode"], self.n_modules - 1).astype(jnp.int32)
+
+    def window_record(self, s):
+        return {}
+
+
+@partial(jax.jit, static_argnums=(0, 1))
+def _policy_rollouts(agent, rec: _Recorder, mode_set: str, agent_state, modes: jax.Array, keys: jax.Array):
+    """Episodes of a batch of trained runs (leading axis runs), one mode per (run, episode): leaves
+    (episodes, runs, max_actions, ...) plus each episode's length."""
+    from cohac_jax import hac as H
+
+    table = agent.hac.env.mode_table(mode_set)
+
+    def episode(_, x):
+        m, k = x
+        params = jax.vmap(lambda mi: mode_params(table, mi))(m)
+        ts = jax.vmap(rec.init)(m)
+        ep = H.collect(
+            agent.hac,
+            agent_state,
+            params,
+            k,
+            True,
+            tracker=rec,
+            tracker_state=ts,
+            moduled_level=agent.wiring.moduled_level,
+            learn_tracker=False,
+        )
+        return None, (ep.tracker["obs"], ep.tracker["action"], ep.tracker["next_obs"], ep.tracker["count"])
+
+    return jax.lax.scan(episode, None, (modes.T, jnp.moveaxis(keys, 1, 0)))[1]
+
+
+def _generate(spec: StreamSpec, seeds: list[int]) -> list[dict[str, np.ndarray]]:
+    """Flat per-seed streams of `spec` (one dict of arrays per seed)."""
+    E = spec.episodes_per_block() * spec.blocks
+    modes = [
+        np.asarray(mode_schedule(jax.random.PRNGKey(s + 7919), E, spec.episodes_per_block(), spec.n_modes, spec.order))
+        for s in seeds
+    ]
+    out = []
+    if spec.policy in ("random", "scripted"):
+        env = make_env(spec.env, spec.max_actions)
+        table = env.mode_table(spec.modes)
+        for s, m in zip(seeds, modes, strict=True):
+            obs, a, o2, valid, _ = jax.device_get(
+                _rollouts(env, spec.policy, table, jnp.asarray(m), jax.random.PRNGKey(s))
+            )
+            end = np.arange(valid.shape[1])[None, :] == valid.sum(1)[:, None] - 1  # success or budget end
+            keep = valid.reshape(-1)
+            epmode = np.repeat(m, env.max_actions)
+            out.append(
+                _flat(
+                    obs.reshape(-1, obs.shape[-1]),
+                    a.reshape(-1, a.shape[-1]),
+                    o2.reshape(-1, o2.shape[-1]),
+                    keep,
+                    end.reshape(-1),
+                    epmode,
+                )
+            )
+        return out
+    agent, state, cfg = load_policy(spec.policy_dir)
+    if agent.hac.env.name != spec.env:
+        raise ConfigError(f"--policy {spec.policy_dir}: a {agent.hac.env.name} policy for a {spec.env} stream")
+    T = agent.hac.env.max_actions
+    n_mod = agent.hac.levels[agent.wiring.moduled_level].n_modules
+    rec = _Recorder(n_mod, T, agent.hac.env.obs_dim, agent.hac.env.action_dim)
+    runs = jax.tree_util.tree_leaves(state.agent)[0].shape[0]
+    pick = np.asarray([s % runs for s in seeds])  # bench seed s follows the policy of run s mod runs
+    agent_state = jax.tree_util.tree_map(lambda x: x[pick], state.agent)
+    keys = jnp.stack([jax.random.split(jax.random.PRNGKey(s), E) for s in seeds])
+    obs, a, o2, count = jax.device_get(
+        _policy_rollouts(agent, rec, spec.modes, agent_state, jnp.asarray(np.stack(modes)), keys)
+    )
+    for j, m in enumerate(modes):
+        valid = np.arange(T)[None, :] < count[:, j, None]  # (E, T)
+        end = np.arange(T)[None, :] == count[:, j, None] - 1
+        out.append(
+            _flat(
+                obs[:, j].reshape(-1, obs.shape[-1]),
+                a[:, j].reshape(-1, a.shape[-1]),
+                o2[:, j].reshape(-1, o2.shape[-1]),
+                valid.reshape(-1),
+                end.reshape(-1),
+                np.repeat(m, T),
+            )
+        )
+    return out
+
+
+def _flat(obs, action, next_obs, keep, end, mode) -> dict[str, np.ndarray]:
+    return dict(
+        obs=obs[keep], action=action[keep], next_obs=next_obs[keep], end=end[keep], mode=mode[keep].astype(np.int32)
+    )
+
+
+def make_stream(
+    spec: StreamSpec, seeds: list[int] | tuple[int, ...], cache_dir: str | None = "runs/detector_bench"
+) -> Stream:
+    """The streams of `spec` for `seeds`, from the cache where present (one .npz per seed, written atomically)."""
+    seeds = [int(s) for s in seeds]
+    path = lambda s: os.path.join(cache_dir, f"{spec.key()}_{s}.npz") if cache_dir else None
+    have = {s: dict(np.load(path(s))) for s in seeds if cache_dir and os.path.exists(path(s))}
+    missing = [s for s in seeds if s not in have]
+    if missing:
+        for s, d in zip(missing, _generate(spec, missing), strict=True):
+            have[s] = d
+            if cache_dir:
+                os.makedirs(cache_dir, exist_ok=True)
+                tmp = path(s) + ".tmp.npz"
+                np.savez(tmp, **d)
+                os.replace(tmp, path(s))
+    L = max(len(have[s]["mode"]) for s in seeds)
+    L = L if L <= PAD else -(-L // PAD) * PAD  # a bucket: streams of similar length share a compiled program
+    pad = lambda x, fill: np.concatenate([x, np.full((L - len(x), *x.shape[1:]), fill, x.dtype)])
+    get = lambda k, fill: np.stack([pad(have[s][k], fill) for s in seeds])
+    valid = np.stack([np.arange(L) < len(have[s]["mode"]) for s in seeds])
+    return Stream(
+        get("obs", 0), get("action", 0), get("next_obs", 0), valid, get("end", False), get("mode", -1), tuple(seeds)
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# The detector on streams
+# ----------------------------------------------------------------------------------------------
+def make_tracker(env_name: str, cfg: DetectorConfig, n_modes: int):
+    """The tracker training would use for `cfg` (whatever its kind): the cohac agent's, built by `make_agent`."""
+    from cohac_jax.agents import make_agent
+
+    env = make_env(env_name)
+    return make_agent("cohac", env, HacConfig(levels=2), cfg, n_modes).detector
+
+
+def _static(cfg: DetectorConfig) -> DetectorConfig:
+    """The shape-determining part (traced fields at their defaults), as `ExperimentConfig.static_config`."""
+    d0 = DetectorConfig()
+    return cfg.replace(**{f: getattr(d0, f) for f in HYPER_FIELDS})
+
+
+@partial(jax.jit, static_argnums=(0, 1))
+def _trace(tracker, end_update: bool, states, run_seed: jax.Array, keys: jax.Array, xs):
+    """Every run's active module after each step of its stream; runs = leading axis of `states`, each run
+    reading stream `run_seed[r]`. As in `hac.collect`, windows close under a batch-level `cond` (a vmapped
+    cond would run the window step on every step). `end_update`: close the window at episode ends too."""
+    observe = jax.vmap(lambda s, o, a, o2, v: tracker.observe(s, o, a, o2, v, True))
+    update = jax.vmap(tracker.update)
+
+    def close(states, due, keys):
+        def do(states):
+            pick = lambda n, o: jnp.where(due.reshape((-1,) + (1,) * (n.ndim - 1)), n, o)
+            return jax.tree_util.tree_map(pick, update(states, keys), states)
+
+        return jax.lax.cond(jnp.any(due), do, lambda s: s, states)
+
+    def body(states, x):
+        o, a, o2, valid, end, t = x
+        g = lambda v: v[run_seed]
+        states = observe(states, g(o), g(a), g(o2), g(valid))
+        k = jax.vmap(lambda k: jax.random.fold_in(k, t))(keys)
+        states = close(states, jax.vmap(tracker.window_full)(states), k)
+        if end_update:
+            states = close(states, g(valid) & g(end), jax.vmap(lambda k: jax.random.fold_in(k, 1))(k))
+        return states, jax.vmap(tracker.active)(states).astype(jnp.int8)
+
+    L = xs[0].shape[1]
+    sw = lambda v: jnp.swapaxes(v, 0, 1)
+    _, act = jax.lax.scan(body, states, (*(sw(v) for v in xs), jnp.arange(L)))
+    return act.T
+
+
+def arm_config(cfg: DetectorConfig, arm: str, n_modes: int) -> DetectorConfig:
+    if arm == "known":
+        return cfg.replace(max_modules=n_modes, known_modes=n_modes)
+    if arm == "open":
+        return cfg.replace(max_modules=max(OPEN_MAX_MODULES, n_modes), known_modes=None)
+    raise ConfigError(f"arm '{arm}' is invalid: allowed one of {list(ARMS)}")
+
+
+def seed_metrics(active: np.ndarray, mode: np.ndarray, window: int, n_modes: int) -> dict[str, Any]:
+    """One run's metrics from its active-module trace and the true modes (valid steps only)."""
+    acc = float(metrics.matched_accuracy(active, mode))
+    delays = metrics.switch_delays(active, mode) / window
+    # premature: a module first used inside a block whose mode already has one (module 0: the first block's)
+    owned, premature = {int(mode[0])}, 0
+    first = np.unique(active, return_index=True)[1]
+    for t in sorted(first):
+        if t == 0:
+            continue
+        m = int(mode[t])
+        premature += m in owned
+        owned.add(m)
+    return dict(
+        matched_accuracy=acc,
+        median_delay_windows=float(np.median(delays)) if delays.size else 0.0,
+        max_delay_windows=float(np.max(delays)) if delays.size else 0.0,
+        premature_spawns=premature,
+        modules=int(np.unique(active).size),
+        false_switches_per_1e5=1e5 * metrics.false_switches(active, mode) / len(mode),
+    )
+
+
+def evaluate(
+    stream: Stream, spec: StreamSpec, settings: dict[str, DetectorConfig], arms: tuple[str, ...] = ARMS
+) -> dict[str, dict[str, list[dict]]]:
+    """{label: {arm: [per-seed metrics]}} of every setting on every seed of `stream`."""
+    out: dict[str, dict[str, list[dict]]] = {lbl: {} for lbl in settings}
+    xs = tuple(jnp.asarray(v) for v in (stream.obs, stream.action, stream.next_obs, stream.valid, stream.end))
+    S = len(stream.seeds)
+    for arm in arms:
+        cfgs = {lbl: arm_config(c, arm, spec.n_modes) for lbl, c in settings.items()}
+        groups: dict[Any, list[str]] = {}
+        for lbl, c in cfgs.items():
+            groups.setdefault(_static(c), []).append(lbl)
+        for static, labels in groups.items():
+            tracker = make_tracker(spec.env, static, spec.n_modes)
+            states = []
+            for lbl in labels:
+                tk = make_tracker(spec.env, cfgs[lbl], spec.n_modes)
+                keys = jnp.stack([jax.random.PRNGKey(10_007 + s) for s in stream.seeds])
+                states.append(jax.vmap(tk.init)(keys))
+            states = jax.tree_util.tree_map(lambda *x: jnp.concatenate(x), *states)
+            run_seed = jnp.tile(jnp.arange(S), len(labels))
+            keys = jnp.stack([jax.random.PRNGKey(20_011 + s) for s in stream.seeds] * len(labels))
+            end_update = bool(getattr(static, "close_at_episode_end", False))
+            act = np.asarray(_trace(tracker, end_update, states, run_seed, keys, xs))
+            for i, lbl in enumerate(labels):
+                rows = []
+                for j in range(S):
+                    v = stream.valid[j]
+                    r = act[i * S + j][v].astype(np.int64)
+                    rows.append(
+                        dict(seed=stream.seeds[j], **seed_metrics(r, stream.mode[j][v], static.window, spec.n_modes))
+                    )
+                out[lbl][arm] = rows
+    return out
+
+
+def record(spec: StreamSpec, label: str, cfg: DetectorConfig, per_arm: dict[str, list[dict]]) -> dict[str, Any]:
+    """One JSON record: the known arm's metrics (the open arm's as `open_*`; exact modules from the open arm
+    where it ran)."""
+    d0 = DetectorConfig().to_dict()
+    setting = {k: v for k, v in cfg.to_dict().items() if d0.get(k) != v}
+    n = spec.n_modes
+    rec: dict[str, Any] = dict(
+        env=spec.env,
+        mode_set=f"{spec.env}/{spec.modes}",
+        policy=spec.policy,
+        label=label,
+        setting=setting,
+        switch_every=spec.episodes_per_block(),
+        blocks=spec.blocks,
+        schedule=spec.order,
+    )
+    for arm, rows in per_arm.items():
+        pre = "" if arm == "known" else "open_"
+        rec[pre + "seeds"] = [r["seed"] for r in rows]
+        rec[pre + "matched_accuracy"] = float(np.mean([r["matched_accuracy"] for r in rows]))
+        rec[pre + "min_matched_accuracy"] = float(np.min([r["matched_accuracy"] for r in rows]))
+        rec[pre + "premature_spawn_seeds"] = [r["seed"] for r in rows if r["premature_spawns"]]
+        rec[pre + "median_delay_windows"] = float(np.median([r["median_delay_windows"] for r in rows]))
+        rec[pre + "max_delay_windows"] = float(np.max([r["max_delay_windows"] for r in rows]))
+        rec[pre + "false_switches_per_1e5"] = float(np.mean([r["false_switches_per_1e5"] for r in rows]))
+        rec[pre + "spurious_modules"] = float(np.mean([max(0, r["modules"] - n) for r in rows]))
+        rec[pre + "exact_modules_seeds"] = [r["seed"] for r in rows if r["modules"] == n]
+        rec[pre + "per_seed"] = rows
+    if "open" in per_arm:
+        rec["exact_modules_seeds"] = rec["open_exact_modules_seeds"]
+        rec.setdefault("seeds", rec["open_seeds"])
+    return rec
+
+
+def run(
+    streams: list[StreamSpec],
+    settings: dict[str, DetectorConfig] | None = None,
+    seeds: tuple[int, ...] = tuple(range(100, 120)),
+    arms: tuple[str, ...] = ARMS,
+    cache_dir: str | None = "runs/detector_bench",
+    log=print,
+) -> list[dict[str, Any]]:
+    """The benchmark: every setting (label -> DetectorConfig; default the shipped defaults and the thesis's)
+    on every stream; one record per (stream, setting)."""
+    if settings is None:
+        settings = {"defaults": DetectorConfig(), "thesis": DetectorConfig().replace(**THESIS)}
+    for a in arms:
+        if a not in ARMS:
+            raise ConfigError(f"arm '{a}' is invalid: allowed one of {list(ARMS)}")
+    out = []
+    for spec in streams:
+        t = time.time()
+        stream = make_stream(spec, seeds, cache_dir)
+        t_stream = time.time() - t
+        t = time.time()
+        res = evaluate(stream, spec, settings, arms)
+        n_steps = int(stream.valid.sum())
+        log(
+            f"{spec.name}: {len(seeds)} seeds, {n_steps / len(seeds):.0f} steps per seed, "
+            f"stream {t_stream:.0f} s, detector {time.time() - t:.0f} s"
+        )
+        for lbl, cfg in settings.items():
+            rec = record(spec, lbl, cfg, res[lbl])
+            rec["steps_per_seed"] = n_steps / len(seeds)
+            out.append(rec)
+    return out
+
+
+def table(records: list[dict[str, Any]]) -> str:
+    """A plain-text table, one row per record."""
+    head = (
+        f"{'stream':<34} {'label':<16} {'acc':>6} {'min':>6} {'delay':>5} {'max':>5} {'prem':>4} "
+        f"{'fs/1e5':>7} | {'open acc':>8} {'exact':>5} {'prem':>4}"
+    )
+    lines = [head, "-" * len(head)]
+    for r in records:
+        n = len(r["seeds"])
+        o = "open_matched_accuracy" in r
+        lines.append(
+            f"{r['mode_set'] + ':' + r['policy']:<34} {r['label']:<16} {r['matched_accuracy']:6.3f} "
+            f"{r['min_matched_accuracy']:6.3f} {r['median_delay_windows']:5.1f} {r['max_delay_windows']:5.1f} "
+            f"{len(r['premature_spawn_seeds']):>2}/{n:<2}{r['false_switches_per_1e5']:7.1f} | "
+            + (
+                f"{r['open_matched_accuracy']:8.3f} {len(r['open_exact_modules_seeds']):>2}/{n:<2} "
+                f"{len(r['open_premature_spawn_seeds']):>2}/{n}"
+                if o
+                else ""
+            )
+        )
+    return "\n".join(lines)
+
+
+def parse_seeds(text: str) -> tuple[int, ...]:
+    """'100-119' or '1,2,5' -> a tuple of seeds."""
+    try:
+        if "-" in text:
+            a, b = text.split("-")
+            seeds = tuple(range(int(a), int(b) + 1))
+        else:
+            seeds = tuple(int(s) for s in text.split(","))
+    except ValueError:
+        raise ConfigError(f"--seeds '{text}': expected A-B or a comma-separated list of ints") from None
+    if not seeds or min(seeds) < 0:
+        raise ConfigError(f"--seeds '{text}': expected non-negative seeds")
+    return seeds
+
+
+def parse_setting(text: str, base: DetectorConfig | None = None) -> tuple[str, DetectorConfig]:
+    """'LABEL:field=value,field=value' (values as JSON; 'detector.' prefixes allowed) -> (label, config);
+    'thesis' and 'defaults' alone name the built-in settings."""
+    base = DetectorConfig() if base is None else base
+    if text == "defaults":
+        return text, base
+    if text == "thesis":
+        return text, DetectorConfig().replace(**THESIS)
+    label, _, body = text.partition(":")
+    if not label or not body:
+        raise ConfigError(f"--setting '{text}': expected LABEL:FIELD=VALUE[,FIELD=VALUE...], 'defaults' or 'thesis'")
+    changes = {}
+    for item in body.split(","):
+        k, eq, v = item.partition("=")
+        k = k.strip().removeprefix("detector.")
+        if not eq or k not in {f.name for f in dataclasses.fields(DetectorConfig)}:
+            raise ConfigError(f"--setting '{text}': '{item}' is not FIELD=VALUE with a DetectorConfig field")
+        try:
+            changes[k] = json.loads(v)
+        except json.JSONDecodeError:
+            changes[k] = v
+    return label, base.replace(**changes)

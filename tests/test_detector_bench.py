@@ -1,0 +1,75 @@
+"""The detector benchmark: its spawn bookkeeping on hand-made traces, and one tiny end-to-end run."""
+
+import json
+
+import numpy as np
+import pytest
+
+from cohac_jax import detector_bench as B
+from cohac_jax.config import ConfigError
+from cohac_jax.detector import DetectorConfig
+
+
+def test_seed_metrics_on_hand_made_traces():
+    mode = np.repeat([0, 1, 0, 1], 100)
+    good = np.repeat([0, 1, 0, 1], 100)
+    good[100:150] = 0  # 50 steps late at the first switch
+    m = B.seed_metrics(good, mode, window=50, n_modes=2)
+    assert m["matched_accuracy"] == pytest.approx(350 / 400)
+    assert (m["premature_spawns"], m["modules"], m["median_delay_windows"], m["max_delay_windows"]) == (0, 2, 0.0, 1.0)
+    early = good.copy()
+    early[40:60] = 1  # module 1 first used inside mode 0's block, which already has module 0
+    assert B.seed_metrics(early, mode, 50, 2)["premature_spawns"] == 1
+    spurious = good.copy()
+    spurious[300:400] = 2  # a third module inside mode 1's second block
+    m = B.seed_metrics(spurious, mode, 50, 2)
+    assert (m["premature_spawns"], m["modules"]) == (1, 3)
+    never = np.zeros(400, np.int64)
+    assert B.seed_metrics(never, mode, 50, 2)["max_delay_windows"] == np.inf
+
+
+def test_bad_input_names_the_field():
+    with pytest.raises(ConfigError, match="policy"):
+        B.StreamSpec(policy="expert")
+    with pytest.raises(ConfigError, match="policy_dir"):
+        B.StreamSpec(policy="trained")
+    with pytest.raises(ConfigError, match="ENV/MODES:POLICY"):
+        B.StreamSpec.parse("pendulum:random")
+    with pytest.raises(ConfigError, match="FIELD=VALUE"):
+        B.parse_setting("x:nonsense=1")
+    assert B.parse_seeds("3-5") == (3, 4, 5)
+
+
+def test_tiny_benchmark_end_to_end(tmp_path):
+    spec = B.StreamSpec(policy="scripted", switch_every=2, blocks=3, max_actions=100)
+    tiny = DetectorConfig(window=50, batch_size=10, warmup_windows=2)
+    recs = B.run([spec], {"defaults": tiny}, seeds=(0, 1), arms=("known",), cache_dir=str(tmp_path), log=lambda s: None)
+    (r,) = recs
+    for k in (
+        "mode_set",
+        "policy",
+        "label",
+        "setting",
+        "seeds",
+        "matched_accuracy",
+        "premature_spawn_seeds",
+        "exact_modules_seeds",
+        "median_delay_windows",
+    ):
+        assert k in r
+    assert (r["mode_set"], r["policy"], r["label"], r["seeds"]) == (
+        "pendulum/torque_sign",
+        "scripted",
+        "defaults",
+        [0, 1],
+    )
+    assert r["setting"] == {"window": 50, "batch_size": 10, "warmup_windows": 2}
+    assert 0.5 <= r["matched_accuracy"] <= 1.0  # Hungarian matching never scores below the majority mode share
+    json.dumps(recs)  # the --json records are plain JSON
+    # the stream came from the cache the second time, and is the same
+    a = B.make_stream(spec, (0, 1), str(tmp_path))
+    b = B.make_stream(spec, (0, 1), None)
+    assert len(list(tmp_path.glob("*.npz"))) == 2
+    np.testing.assert_array_equal(a.obs, b.obs)
+    np.testing.assert_array_equal(a.mode, b.mode)
+    assert a.end.sum() == 2 * 6  # every episode ends once

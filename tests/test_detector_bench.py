@@ -73,3 +73,26 @@ def test_tiny_benchmark_end_to_end(tmp_path):
     np.testing.assert_array_equal(a.obs, b.obs)
     np.testing.assert_array_equal(a.mode, b.mode)
     assert a.end.sum() == 2 * 6  # every episode ends once
+
+
+def test_episode_end_closes_the_window_in_training_episodes():
+    """`close_at_episode_end`: hac.collect closes the partial window after a training episode (the hook the
+    benchmark's `end` steps stand for); a 30-step episode never fills a 50-step window by itself."""
+    import jax
+
+    from cohac_jax import hac as H
+    from cohac_jax.agents import make_agent
+    from cohac_jax.config import HacConfig
+    from cohac_jax.envs import Pendulum, mode_params
+
+    env = Pendulum(max_actions=30)
+    det = DetectorConfig(window=50, batch_size=10, warmup_windows=0, close_at_episode_end=True)
+    agent = make_agent("flat_cohac", env, HacConfig(hidden=(8,), batch_size=8, updates_per_episode=1), det, 2)
+    state = jax.vmap(agent.init)(jax.random.split(jax.random.PRNGKey(0), 1))
+    params = jax.vmap(lambda m: mode_params(env.mode_table("torque_sign"), m))(np.zeros(1, np.int32))
+    ep = jax.jit(
+        lambda s, p, k: H.collect(agent.hac, s.agent, p, k, True, tracker=agent.detector, tracker_state=s.tracker)
+    )(state, params, jax.random.split(jax.random.PRNGKey(1), 1))
+    assert int(ep.n_windows[0]) == 1 and int(ep.tracker.n_windows[0]) == 1
+    assert int(ep.tracker.window.count[0]) == 0  # emptied
+    assert int(ep.core.steps[0]) == 30 or bool(ep.core.success[0])

@@ -46,7 +46,7 @@ import optax
 from flax import struct
 
 from cohac_jax import replay
-from cohac_jax.config import _Base, _fail, _float, _int
+from cohac_jax.config import _Base, _choice, _fail, _float, _int
 from cohac_jax.networks import MLP
 
 Array = jax.Array
@@ -104,6 +104,14 @@ class DetectorConfig(_Base):
     persistent_buffer: bool = False
     # Ring size per module for that variant (100 windows); it rides in the detector state, so keep it modest.
     buffer_size: int = 50_000
+    # Readings where the thesis is silent (measured on `cohac detector-bench`; see docs/design.md):
+    # per-step scores normalise the losses to unit mean over the live modules at every step ("step"), or by one
+    # scalar per window, the live modules' mean loss over the previous window ("window")
+    normalise: str = "step"
+    # "residual": s' = s + f(s, a); "direct": s' = f(s, a) (the thesis's T_i(s, a) -> s')
+    predict: str = "residual"
+    # close the window at every episode end too (modes change only between episodes), so no window mixes modes
+    close_at_episode_end: bool = False
 
     def __post_init__(self) -> None:
         if isinstance(self.hidden, list):
@@ -125,6 +133,10 @@ class DetectorConfig(_Base):
             _fail("DetectorConfig", "hidden", self.hidden, "a tuple of positive ints")
         if not isinstance(self.persistent_buffer, bool):
             _fail("DetectorConfig", "persistent_buffer", self.persistent_buffer, "True or False")
+        _choice(self, "normalise", ("step", "window"))
+        _choice(self, "predict", ("residual", "direct"))
+        if not isinstance(self.close_at_episode_end, bool):
+            _fail("DetectorConfig", "close_at_episode_end", self.close_at_episode_end, "True or False")
         # checked whether or not the variant is on, so a bad value never waits to surprise a later run
         _int(self, "buffer_size", self.window if self.persistent_buffer else 1, 100_000_000)
 
@@ -186,6 +198,7 @@ class DetectorState:
     last_window_losses: Array  # float32 (max_modules,): every slot's mean window loss (a candidate's after training)
     last_window_n_live: Array  # int32
     last_window_spawned: Array  # bool: a candidate went live
+    loss_scale: Array = None  # type: ignore[assignment]  # float32: live modules' mean loss on the last window
     hp: DetectorHyper = None  # type: ignore[assignment]  # set by `Detector.init`
 
 
@@ -255,7 +268,8 @@ class Detector:
     # --- predictions and losses ---------------------------------------------------------------------
     def predict(self, params: PyTree, obs: Array, action: Array) -> Array:
         """One module's predicted next state (any leading batch shape)."""
-        return obs + self.net.apply(params, jnp.concatenate([obs, action], axis=-1))
+        out = self.net.apply(params, jnp.concatenate([obs, action], axis=-1))
+        return out if self.cfg.predict == "direct" else obs + out
 
     def huber(self, err: Array, hp: DetectorHyper | None = None) -> Array:
         """Eq 4.2 on the Euclidean norm of the last axis of `err` (safe gradient at 0)."""
@@ -275,11 +289,11 @@ class Detector:
         """Every slot's loss: shape (max_modules, *batch)."""
         return jax.vmap(lambda p: self.loss(p, obs, action, next_obs, hp))(params)
 
-    def scores(self, losses: Array, mask: Array, hp: DetectorHyper | None = None) -> Array:
-        """Eq 4.3 over the slots in `mask`: losses normalised to unit mean over them, then
-        softmax(-L / (2 sigma^2)); 0 outside the mask."""
+    def scores(self, losses: Array, mask: Array, hp: DetectorHyper | None = None, scale: Array | None = None) -> Array:
+        """Eq 4.3 over the slots in `mask`: losses divided by `scale` (default: their mean over the mask, so unit
+        mean), then softmax(-L / (2 sigma^2)); 0 outside the mask."""
         m = mask.astype(losses.dtype)
-        mean = jnp.sum(jnp.where(mask, losses, 0.0)) / jnp.maximum(jnp.sum(m), 1.0)
+        mean = jnp.sum(jnp.where(mask, losses, 0.0)) / jnp.maximum(jnp.sum(m), 1.0) if scale is None else scale
         normed = losses / jnp.maximum(mean, jnp.finfo(losses.dtype).tiny)
         logits = jnp.where(mask, -normed / (2.0 * self.hyper(hp).sigma ** 2), -jnp.inf)
         return jax.nn.softmax(logits)
@@ -321,6 +335,7 @@ class Detector:
             last_window_losses=jnp.zeros((M,), jnp.float32),
             last_window_n_live=jnp.ones((), jnp.int32),
             last_window_spawned=jnp.zeros((), bool),
+            loss_scale=jnp.zeros((), jnp.float32),
             hp=DetectorHyper.of(cfg),
         )
 
@@ -332,7 +347,9 @@ class Detector:
         room: call `maybe_update` after every `observe`). `valid` False: nothing changes. Never learns."""
         cfg, hp = self.cfg, state.hp
         losses = self.module_losses(state.params, obs, action, next_obs, hp)
-        score = self.scores(losses, state.live, hp)
+        # "window": one scalar per window (per step until a window has closed)
+        scale = None if cfg.normalise == "step" else jnp.where(state.loss_scale > 0, state.loss_scale, jnp.mean(losses))
+        score = self.scores(losses, state.live, hp, scale)
         lam = jnp.where(state.live, state.lam + hp.alpha * (score - state.lam), 0.0)
         lam = lam / jnp.sum(lam)  # a no-op up to rounding: keeps float32 drift from accumulating
         active = self._switch(lam, state.live, state.active, hp.phi)
@@ -355,6 +372,14 @@ class Detector:
 
     def window_full(self, state: DetectorState) -> Array:
         return state.window.count >= self.cfg.window
+
+    @property
+    def closes_at_episode_end(self) -> bool:
+        """`hac.collect` then closes a pending window after every training episode (`window_pending`)."""
+        return self.cfg.close_at_episode_end
+
+    def window_pending(self, state: DetectorState) -> Array:
+        return state.window.count > 0
 
     # --- TrainModule (Alg 4.2) ----------------------------------------------------------------------
     def _train(
@@ -463,4 +488,5 @@ class Detector:
             last_window_losses=mean_loss,
             last_window_n_live=jnp.sum(live).astype(jnp.int32),
             last_window_spawned=adopted,
+            loss_scale=jnp.sum(jnp.where(state.live, mean_loss, 0.0)) / jnp.sum(state.live),
         )

@@ -32,6 +32,7 @@ import dataclasses
 import hashlib
 import json
 import os
+import re
 import time
 from dataclasses import dataclass
 from functools import partial
@@ -496,7 +497,7 @@ def evaluate(
             states = jax.tree_util.tree_map(lambda *x: jnp.concatenate(x), *states)
             run_seed = jnp.tile(jnp.arange(S), len(labels))
             keys = jnp.stack([jax.random.PRNGKey(20_011 + s) for s in stream.seeds] * len(labels))
-            end_update = bool(getattr(static, "close_at_episode_end", False))
+            end_update = bool(getattr(tracker, "closes_at_episode_end", False))  # as hac.collect's hook
             act = np.asarray(_trace(tracker, end_update, states, run_seed, keys, xs))
             for i, lbl in enumerate(labels):
                 rows = []
@@ -629,7 +630,7 @@ def parse_setting(text: str, base: DetectorConfig | None = None) -> tuple[str, D
     if not label or not body:
         raise ConfigError(f"--setting '{text}': expected LABEL:FIELD=VALUE[,FIELD=VALUE...], 'defaults' or 'thesis'")
     changes = {}
-    for item in body.split(","):
+    for item in re.split(r",(?![^\[]*\])", body):  # commas inside [...] belong to a list value
         k, eq, v = item.partition("=")
         k = k.strip().removeprefix("detector.")
         if not eq or k not in {f.name for f in dataclasses.fields(DetectorConfig)}:

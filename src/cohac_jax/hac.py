@@ -507,30 +507,35 @@ def collect(
             )
             if learn_tracker:
                 full = jax.vmap(tracker.window_full)(ts)
-
-                def close_windows(args):
-                    ts, windows, n_windows = args
-                    ks = jax.vmap(lambda k: jax.random.fold_in(k, it))(tkeys)
-                    upd = jax.vmap(tracker.update)(ts, ks)
-                    pick = lambda n, o: jnp.where(full.reshape((-1,) + (1,) * (n.ndim - 1)), n, o)
-                    ts = jax.tree_util.tree_map(pick, upd, ts)
-                    rec = jax.vmap(tracker.window_record)(ts)
-                    idx = jnp.where(full, n_windows, windows_cap)
-                    windows = jax.tree_util.tree_map(
-                        lambda w, r: jax.vmap(lambda wi, ri, ii: wi.at[ii].set(ri, mode="drop"))(w, r, idx),
-                        windows,
-                        rec,
-                    )
-                    return ts, windows, n_windows + full.astype(jnp.int32)
-
                 ts, windows, n_windows = jax.lax.cond(
-                    jnp.any(full), close_windows, lambda args: args, (ts, windows, n_windows)
+                    jnp.any(full), partial(close_windows, full, it), lambda args: args, (ts, windows, n_windows)
                 )
         return core, rows, ts, usage, windows, n_windows, it + 1
 
+    def close_windows(full, it, args):
+        ts, windows, n_windows = args
+        ks = jax.vmap(lambda k: jax.random.fold_in(k, it))(tkeys)
+        upd = jax.vmap(tracker.update)(ts, ks)
+        pick = lambda n, o: jnp.where(full.reshape((-1,) + (1,) * (n.ndim - 1)), n, o)
+        ts = jax.tree_util.tree_map(pick, upd, ts)
+        rec = jax.vmap(tracker.window_record)(ts)
+        idx = jnp.where(full, n_windows, windows_cap)
+        windows = jax.tree_util.tree_map(
+            lambda w, r: jax.vmap(lambda wi, ri, ii: wi.at[ii].set(ri, mode="drop"))(w, r, idx),
+            windows,
+            rec,
+        )
+        return ts, windows, n_windows + full.astype(jnp.int32)
+
     windows_cap = 0 if windows is None else jax.tree_util.tree_leaves(windows)[0].shape[1]
     init = (core, rows, tracker_state, usage, windows, jnp.zeros((n_runs,), jnp.int32), jnp.zeros((), jnp.int32))
-    core, rows, ts, usage, windows, n_windows, _ = jax.lax.while_loop(lambda c: jnp.any(~c[0].done), body, init)
+    core, rows, ts, usage, windows, n_windows, it = jax.lax.while_loop(lambda c: jnp.any(~c[0].done), body, init)
+    if tracker is not None and learn_tracker and getattr(tracker, "closes_at_episode_end", False):
+        # detector hook (`DetectorConfig.close_at_episode_end`): the episode's partial window closes at its end
+        pending = jax.vmap(tracker.window_pending)(ts)
+        ts, windows, n_windows = jax.lax.cond(
+            jnp.any(pending), partial(close_windows, pending, it), lambda args: args, (ts, windows, n_windows)
+        )
     return Episode(core, rows, ts, usage, windows, n_windows)
 
 

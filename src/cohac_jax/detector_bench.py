@@ -206,14 +206,16 @@ def load_policy(policy_dir: str):
     from cohac_jax import protocol
     from cohac_jax.checkpoint import Checkpointer, fingerprint
 
-    cfg = _config_from_dict(_read_json(os.path.join(policy_dir, "config.json")))
+    raw = _read_json(os.path.join(policy_dir, "config.json"))
+    cfg = _config_from_dict(raw)
     agent = protocol.build_agent(cfg)
     like = protocol.init_state(agent, cfg)
     ck = Checkpointer(os.path.join(policy_dir, "checkpoints"))
     step = ck.latest()
     if step is None:
         raise ConfigError(f"--policy {policy_dir}: no checkpoint in {policy_dir}/checkpoints")
-    state, _ = ck.restore(step, like, fingerprint(cfg.to_dict()))
+    # the file's own fingerprint: config fields added since it was written take their defaults here
+    state, _ = ck.restore(step, like, fingerprint(raw))
     ck.close()
     return agent, state, cfg
 
@@ -278,7 +280,7 @@ class _Recorder:
         return {}
 
 
-@partial(jax.jit, static_argnums=(0, 1))
+@partial(jax.jit, static_argnums=(0, 1, 2))
 def _policy_rollouts(agent, rec: _Recorder, mode_set: str, agent_state, modes: jax.Array, keys: jax.Array):
     """Episodes of a batch of trained runs (leading axis runs), one mode per (run, episode): leaves
     (episodes, runs, max_actions, ...) plus each episode's length."""

@@ -23,6 +23,7 @@ import jax
 
 from cohac_jax.config import ConfigError, HacConfig
 from cohac_jax.detector import Detector, DetectorConfig
+from cohac_jax.detector_cusum import CusumDetector
 from cohac_jax.envs import Env
 from cohac_jax.hac import Hac, TrainState, Wiring, build, init_train_state
 
@@ -101,6 +102,6 @@ def make_agent(
     # detector agents: cohac, flat_cohac, cohac_buffer
     if name == "cohac_buffer":
         detector_cfg = detector_cfg.replace(persistent_buffer=True)
-    detector = Detector(env.obs_dim, env.action_dim, detector_cfg)
+    detector = (CusumDetector if detector_cfg.kind == "cusum" else Detector)(env.obs_dim, env.action_dim, detector_cfg)
     hac = build(env, hac_cfg, n_modules=per_level(detector_cfg.max_modules))
     return Agent(name, hac, Wiring(tracker=detector, moduled_level=moduled_level, n_modes=n_modes))

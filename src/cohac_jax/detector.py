@@ -46,7 +46,7 @@ import optax
 from flax import struct
 
 from cohac_jax import replay
-from cohac_jax.config import _Base, _fail, _float, _int
+from cohac_jax.config import _Base, _choice, _fail, _float, _int
 from cohac_jax.networks import MLP
 
 Array = jax.Array
@@ -104,6 +104,19 @@ class DetectorConfig(_Base):
     persistent_buffer: bool = False
     # Ring size per module for that variant (100 windows); it rides in the detector state, so keep it modest.
     buffer_size: int = 50_000
+    # Which detector: "softmax" (the thesis's, this module) or "cusum" (a calibrated sequential test of Gaussian
+    # next-state models, `detector_cusum`). The cusum_* fields below are read by "cusum" only.
+    kind: str = "softmax"
+    # Target false alarms per primitive step; the threshold is h = log(max_modules / cusum_false_alarm).
+    cusum_false_alarm: float = 1e-5
+    # The new-mode alternative: the active module's density moved this many standard deviations (MBCD: 2).
+    cusum_new_sigmas: float = 2.0
+    # Drift allowance k (nats per step) subtracted from every statistic's increment.
+    cusum_drift: float = 0.0
+    # Windows a module trains before its density is tested (against others, or as the active one).
+    cusum_settle_windows: int = 2
+    # Floor on every per-dimension standard deviation (obs units).
+    cusum_min_std: float = 1e-3
 
     def __post_init__(self) -> None:
         if isinstance(self.hidden, list):
@@ -127,6 +140,12 @@ class DetectorConfig(_Base):
             _fail("DetectorConfig", "persistent_buffer", self.persistent_buffer, "True or False")
         # checked whether or not the variant is on, so a bad value never waits to surprise a later run
         _int(self, "buffer_size", self.window if self.persistent_buffer else 1, 100_000_000)
+        _choice(self, "kind", ("softmax", "cusum"))
+        _float(self, "cusum_false_alarm", 0.0, 1.0, lo_open=True, hi_open=True)
+        _float(self, "cusum_new_sigmas", 1.0, 100.0, lo_open=True)
+        _float(self, "cusum_drift", 0.0, 1e6)
+        _int(self, "cusum_settle_windows", 0)
+        _float(self, "cusum_min_std", 0.0, 1e6, lo_open=True)
 
     @property
     def spawn_cap(self) -> int:

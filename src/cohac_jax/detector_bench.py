@@ -44,6 +44,7 @@ import numpy as np
 from cohac_jax import metrics
 from cohac_jax.config import ConfigError, HacConfig, _fail, _int
 from cohac_jax.detector import HYPER_FIELDS, DetectorConfig
+from cohac_jax.detector_cusum import HYPER_FIELDS as CUSUM_HYPER_FIELDS
 from cohac_jax.envs import make_env, mode_params, mode_schedule, within
 
 PyTree = Any
@@ -409,7 +410,7 @@ def make_tracker(env_name: str, cfg: DetectorConfig, n_modes: int):
 def _static(cfg: DetectorConfig) -> DetectorConfig:
     """The shape-determining part (traced fields at their defaults), as `ExperimentConfig.static_config`."""
     d0 = DetectorConfig()
-    return cfg.replace(**{f: getattr(d0, f) for f in HYPER_FIELDS})
+    return cfg.replace(**{f: getattr(d0, f) for f in HYPER_FIELDS + CUSUM_HYPER_FIELDS})
 
 
 @partial(jax.jit, static_argnums=(0, 1))

@@ -33,6 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from cohac_jax import detector as D
+from cohac_jax import detector_cusum as C
 from cohac_jax import hac as H
 from cohac_jax.agents import AGENTS, Agent, check_agent, make_agent
 from cohac_jax.config import ConfigError, EnvConfig, HacConfig, _Base, _fail, _int
@@ -75,6 +76,9 @@ class ProtocolConfig(_Base):
 
 # Numeric fields a population may vary across its runs (traced per run, so they share one program)
 POPULATION_FIELDS = tuple(f"hac.{f}" for f in H.HYPER_FIELDS) + tuple(f"detector.{f}" for f in D.HYPER_FIELDS)
+# and the cusum detector's (detector.kind = "cusum")
+_DETECTOR_TRACED = D.HYPER_FIELDS + tuple(f for f in C.HYPER_FIELDS if f not in D.HYPER_FIELDS)
+POPULATION_FIELDS += tuple(f"detector.{f}" for f in _DETECTOR_TRACED[len(D.HYPER_FIELDS) :])
 
 
 @dataclass(frozen=True)
@@ -178,7 +182,7 @@ class ExperimentConfig(_Base):
         return dataclasses.replace(
             self,
             hac=self.hac.replace(**{f: getattr(hac0, f) for f in H.HYPER_FIELDS}),
-            detector=self.detector.replace(**{f: getattr(det0, f) for f in D.HYPER_FIELDS}),
+            detector=self.detector.replace(**{f: getattr(det0, f) for f in _DETECTOR_TRACED}),
             population=(),
         )
 
@@ -305,12 +309,13 @@ def build_agent(cfg: ExperimentConfig) -> Agent:
     return make_agent(s.agent, env, s.hac, s.detector, s.env.n_modes, s.moduled_level)
 
 
-def run_hypers(cfg: ExperimentConfig) -> tuple[H.HacHyper, D.DetectorHyper]:
+def run_hypers(cfg: ExperimentConfig) -> tuple[H.HacHyper, D.DetectorHyper | C.CusumHyper]:
     """Every run's traced hyper-parameters, stacked over runs."""
     stack = lambda *xs: jax.tree_util.tree_map(lambda *v: jnp.stack(v), *xs)
     settings = [cfg.setting_config(k) for k in range(cfg.n_settings)]
     hac = [H.HacHyper.of(settings[k].hac) for k in cfg.run_settings]
-    dets = [D.DetectorHyper.of(settings[k].detector) for k in cfg.run_settings]
+    hyper = C.CusumHyper.of if cfg.detector.kind == "cusum" else D.DetectorHyper.of
+    dets = [hyper(settings[k].detector) for k in cfg.run_settings]
     return stack(*hac), stack(*dets)
 
 
@@ -323,7 +328,7 @@ def init_state(agent: Agent, cfg: ExperimentConfig) -> TrainState:
 # jit (compiled once per agent and run count): every leaf gets its own buffer (eager vmap can alias equal
 # leaves, which donation rejects)
 @partial(jax.jit, static_argnums=(0,))
-def _init_runs(agent: Agent, seeds: jax.Array, hac_hp: H.HacHyper, det_hp: D.DetectorHyper) -> TrainState:
+def _init_runs(agent: Agent, seeds: jax.Array, hac_hp: H.HacHyper, det_hp: PyTree) -> TrainState:
     def one(seed, hac_hp, det_hp):
         state = agent.init(jax.random.PRNGKey(seed))
         state = state.replace(agent=state.agent.replace(hp=hac_hp))

@@ -31,12 +31,19 @@ def rows_of(d: dict, label: str) -> list[dict]:
                 "dir": label + (f" {json.dumps(values)}" if len(population) > 1 else ""),
                 "agent": cfg["agent"],
                 "seeds": len(cfg["seeds"]),
-                "episodes_done": int(tr_["episode"].max()) + 1 if len(tr_) else 0,
+                "episodes_done": _episodes_done(tr_, t_),
                 "episodes_planned": cfg["protocol"]["episodes"],
                 **s,
             }
         )
     return out
+
+
+def _episodes_done(train, tests) -> int:
+    if len(train):
+        return int(train["episode"].max()) + 1
+    # the Brax agents (brax_baselines) keep no train.csv: their last test phase's protocol point
+    return int(tests["after_episodes"].max()) if len(tests) and "env_steps" in tests else 0
 
 
 def rows(root: str) -> list[dict]:

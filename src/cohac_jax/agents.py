@@ -13,6 +13,8 @@ episode functions of `hac`; they differ only in these two objects.
 | oracle       | cohac fed the true mode instead of the detector                                   |
 | onehot       | HAC whose moduled level is one actor-critic with a one-hot true mode in its input |
 | cohac_buffer | cohac with the persistent-buffer detector (figure 5.13)                           |
+
+Brax's own SAC and PPO (`brax_sac`, `brax_ppo`) are not built from these parts: `brax_baselines` runs them.
 """
 
 from __future__ import annotations

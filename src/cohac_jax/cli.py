@@ -92,8 +92,10 @@ def _train_preset(
     )
     results = {}
     for label, cfg in runs:
+        # brax_sac / brax_ppo run Brax's own training loops (brax_baselines); every other agent, the protocol's
+        run_fn = protocol.run if isinstance(cfg, protocol.ExperimentConfig) else _brax_run()
         try:
-            results[label] = protocol.run(
+            results[label] = run_fn(
                 cfg,
                 out=os.path.join(out, label),
                 resume=resume,
@@ -106,6 +108,12 @@ def _train_preset(
             _fail(str(e))
         _print_table(label, results[label])
     return results
+
+
+def _brax_run():
+    from cohac_jax import brax_baselines
+
+    return brax_baselines.run
 
 
 @app.command()
@@ -230,6 +238,10 @@ def search_cmd(
     name = preset + "-smoke" if smoke and not preset.endswith(("-smoke", ".toml")) else preset
     p, runs = _resolve(name, seeds, None, set_ or [], [agent] if agent else [])
     label, cfg = runs[0]
+    from cohac_jax.protocol import ExperimentConfig
+
+    if not isinstance(cfg, ExperimentConfig):  # brax_sac / brax_ppo
+        _fail(f"--agent {label}: Brax's agents train in Brax's own loops, one seed at a time; search tunes populations")
     if agent is None and len(p.runs) > 1:
         typer.echo(f"tuning agent '{label}' (first of {', '.join(lbl for lbl, _ in p.runs)}; --agent to choose)")
     try:

@@ -105,6 +105,8 @@ DISPLAY: dict[str, str] = {
     "cohac_linear": "Linear detector",
     "cohac_mlp": "MLP detector",
     "cohac_5modules": "CoHAC, 5 modules allowed",
+    "brax_sac": "Brax SAC",
+    "brax_ppo": "Brax PPO",
 }
 
 _PALETTE = {
@@ -118,6 +120,8 @@ _PALETTE = {
     "cohac_linear": "tab:blue",
     "cohac_mlp": "tab:olive",
     "cohac_5modules": "tab:cyan",
+    "brax_sac": "tab:gray",
+    "brax_ppo": "gold",
 }
 _SPARE = ["tab:gray", "tab:olive", "tab:cyan", "tab:pink", "tab:brown", "gold", "navy", "teal"]
 
@@ -1046,6 +1050,13 @@ def fig_generic(preset: Source, out: str | os.PathLike, stat: str = "mean") -> s
     return _success_length(found, out, "generic", "Test success and length", [(k, ()) for k in found], stat=stat)
 
 
+def _fig_baselines(preset: Source, out: str | os.PathLike, stat: str = "mean") -> str:
+    """Success over env steps (issue 18's baselines preset): `step_figure.fig_baselines`."""
+    from cohac_jax.step_figure import fig_baselines
+
+    return fig_baselines(preset, out, stat)
+
+
 FIGURES: dict[str, Callable[..., str]] = {
     "5.3": fig_5_3,
     "5.4": fig_5_4,
@@ -1059,6 +1070,7 @@ FIGURES: dict[str, Callable[..., str]] = {
     "5.12": fig_5_12,
     "5.13": fig_5_13,
     "5.14": fig_5_14,
+    "baselines": _fig_baselines,
 }
 
 

@@ -27,14 +27,17 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from cohac_jax import brax_baselines
 from cohac_jax.config import ConfigError, EnvConfig, HacConfig
 from cohac_jax.detector import DetectorConfig
 from cohac_jax.protocol import ExperimentConfig, ProtocolConfig
 
 SECTIONS = {"env": EnvConfig, "hac": HacConfig, "detector": DetectorConfig, "protocol": ProtocolConfig}
-TOP_KEYS = {"figure", "title", "agents", "seeds", "moduled_level", "variants", "smoke", *SECTIONS}
-VARIANT_KEYS = {"agent", "moduled_level", *SECTIONS}
-SMOKE_KEYS = {"seeds", "agents", *SECTIONS}
+# [brax]: the brax_sac / brax_ppo agents' own section (`brax_baselines.BraxConfig`); the other agents ignore it
+OVERRIDABLE = {**SECTIONS, "brax": brax_baselines.BraxConfig}
+TOP_KEYS = {"figure", "title", "agents", "seeds", "moduled_level", "variants", "smoke", *OVERRIDABLE}
+VARIANT_KEYS = {"agent", "moduled_level", *OVERRIDABLE}
+SMOKE_KEYS = {"seeds", "agents", *OVERRIDABLE}
 
 
 def preset_dir() -> Path:
@@ -66,7 +69,10 @@ def _check_keys(where: str, d: dict, allowed: set[str]) -> None:
 
 
 def _section(name: str, overrides: dict) -> Any:
-    cls = SECTIONS[name]
+    return _section_of(SECTIONS[name], name, overrides)
+
+
+def _section_of(cls: type, name: str, overrides: dict) -> Any:
     fields = {f.name for f in dataclasses.fields(cls)}
     if not isinstance(overrides, dict):
         raise ConfigError(f"[{name}] must be a table of fields, got {overrides!r}")
@@ -95,12 +101,18 @@ def from_dict(name: str, d: dict, smoke: bool = False) -> Preset:
     if not agents and not variants:
         raise ConfigError(f"preset '{name}': needs 'agents' or [variants.*]")
     seeds = tuple(d.get("seeds", (0, 1, 2, 3, 4)))
-    base = {k: d.get(k, {}) for k in SECTIONS}
+    base = {k: d.get(k, {}) for k in OVERRIDABLE}
     specs = [(a, {"agent": a}) for a in agents] + list(variants.items())
     runs = []
     for label, spec in specs:
         _check_keys(f"preset '{name}' variant '{label}'", spec, VARIANT_KEYS)
-        merged = _merge(base, {k: spec[k] for k in SECTIONS if k in spec})
+        merged = _merge(base, {k: spec[k] for k in OVERRIDABLE if k in spec})
+        brax = _section_of(brax_baselines.BraxConfig, "brax", merged.get("brax", {}))  # validated for every agent
+        if spec.get("agent", label) in brax_baselines.BRAX_AGENTS:
+            env, protocol = (_section(k, merged.get(k, {})) for k in ("env", "protocol"))
+            cfg = brax_baselines.BraxExperimentConfig(spec.get("agent", label), env, protocol, brax, seeds)
+            runs.append((label, cfg))
+            continue
         if "env" in merged and "name" not in merged["env"]:
             merged["env"] = {"name": "pendulum", **merged["env"]}
         env_name = merged.get("env", {}).get("name", "pendulum")
@@ -152,9 +164,9 @@ def parse_override(text: str) -> tuple[str, str, Any]:
         raise ConfigError(f"override '{text}': expected SECTION.FIELD=VALUE, e.g. detector.alpha=0.1")
     key, raw = text.split("=", 1)
     section, field = key.strip().split(".", 1)
-    if section not in SECTIONS:
-        raise ConfigError(f"override '{text}': unknown section '{section}'; allowed: {sorted(SECTIONS)}")
-    fields = {f.name for f in dataclasses.fields(SECTIONS[section])}
+    if section not in OVERRIDABLE:
+        raise ConfigError(f"override '{text}': unknown section '{section}'; allowed: {sorted(OVERRIDABLE)}")
+    fields = {f.name for f in dataclasses.fields(OVERRIDABLE[section])}
     if field not in fields:
         raise ConfigError(f"override '{text}': unknown field '{section}.{field}'; allowed: {sorted(fields)}")
     try:
@@ -167,8 +179,11 @@ def parse_override(text: str) -> tuple[str, str, Any]:
 
 
 def apply_overrides(cfg: ExperimentConfig, overrides: list[str]) -> ExperimentConfig:
-    """Apply SECTION.FIELD=VALUE overrides; every changed section is validated again."""
+    """Apply SECTION.FIELD=VALUE overrides; every changed section is validated again. A section the agent has
+    not (brax.* for the HAC agents; hac.* and detector.* for brax_sac / brax_ppo) does not apply to it."""
     for text in overrides:
         section, field, value = parse_override(text)
+        if not hasattr(cfg, section):
+            continue
         cfg = cfg.replace(**{section: getattr(cfg, section).replace(**{field: value})})
     return cfg

@@ -461,7 +461,7 @@ def run(
     from tqdm.auto import tqdm
 
     from cohac_jax.checkpoint import Checkpointer, fingerprint
-    from cohac_jax.results import ResultsStore, atomic_write_json, summarize, test_rows, train_rows, window_rows
+    from cohac_jax.results import ResultsStore, summarize, test_rows, train_rows, window_rows
 
     check(cfg)
     if resume and not checkpoint:
@@ -479,12 +479,7 @@ def run(
     first, ckpt, fp = 0, None, fingerprint(cfg.to_dict())
     lock = None
     if out is not None:
-        lock = _lock(out)
-        try:
-            _prepare_dir(out, cfg, resume)
-        except BaseException:
-            _unlock(lock)
-            raise
+        lock = open_dir(out, cfg, resume)
         if checkpoint:
             ckpt = Checkpointer(os.path.join(out, "checkpoints"))
         step = ckpt.latest() if (resume and ckpt is not None) else None
@@ -535,13 +530,20 @@ def run(
             {"setting": k, "values": cfg.population[k], **summarize(store, cfg.env.n_modes, setting=k)}
             for k in range(cfg.n_settings)
         ]
+    return finish(cfg, store, summary, out, state, t0, 1 if sharding is None else sharding.mesh.size)
+
+
+def finish(cfg, store, summary: dict, out: str | None, state: Any, t0: float, devices: int) -> dict[str, Any]:
+    """A run's facts added to its summary, summary.json written, and `run`'s return value (also brax_baselines')."""
+    from cohac_jax.results import atomic_write_json
+
     summary.update(
         agent=cfg.agent,
         env=cfg.env.name,
         modes=cfg.env.modes,
         seeds=list(cfg.seeds),
         device=jax.devices()[0].device_kind,
-        devices=1 if sharding is None else sharding.mesh.size,
+        devices=devices,
         wall_s=round(time.time() - t0, 2),
     )
     if out is not None:
@@ -559,6 +561,17 @@ def _with_setting(rows, cfg: ExperimentConfig):
     if len(rows):
         rows.insert(rows.columns.get_loc("run") + 1, "setting", np.asarray(cfg.run_settings)[rows["run"].to_numpy()])
     return rows
+
+
+def open_dir(out: str, cfg, resume: bool):
+    """Lock `out` and check (resume) or write its config.json; returns the lock (release it with `_unlock`)."""
+    lock = _lock(out)
+    try:
+        _prepare_dir(out, cfg, resume)
+    except BaseException:
+        _unlock(lock)
+        raise
+    return lock
 
 
 def _lock(out: str):

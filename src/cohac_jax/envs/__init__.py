@@ -23,7 +23,15 @@ def make_env(name: str, max_actions: int | None = None) -> Env:
     return AntReacher(**kw)
 
 
+def brax_env(*args, **kwargs):
+    """Our env as a `brax.envs.base.Env` (`envs.brax_env.brax_env`; brax is imported on first use)."""
+    from cohac_jax.envs.brax_env import brax_env as make
+
+    return make(*args, **kwargs)
+
+
 __all__ = [
+    "brax_env",
     "Box",
     "Env",
     "ENV_NAMES",

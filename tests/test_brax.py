@@ -204,3 +204,12 @@ def test_a_resumed_run_keeps_finished_seeds_and_retrains_the_rest_identically(sm
         B.run(cfg, out=d, progress=False)
     res = B.run(cfg, out=d, resume=True, progress=False)  # seed 0 kept, seed 1 trained again
     pd.testing.assert_frame_equal(res["tests"].reset_index(drop=True), full, check_dtype=False)
+
+
+def test_episode_counted_runs_get_env_steps_from_their_training_lengths():
+    from cohac_jax.step_figure import env_steps_of
+
+    train = pd.DataFrame({"run": [0] * 4 + [1] * 4, "episode": [0, 1, 2, 3] * 2, "length": [3, 5, 2, 4, 1, 1, 1, 1]})
+    tests = pd.DataFrame({"run": [0, 0, 1, 1], "after_episodes": [2, 4, 2, 4], "mode": 0, "success": 0.5})
+    got = env_steps_of({"tests": tests, "train": train})
+    assert got.sort_values(["run", "after_episodes"])["env_steps"].to_list() == [8, 14, 2, 4]

@@ -6,7 +6,7 @@ the package attribute is the function).
 """
 
 from cohac_jax import presets
-from cohac_jax.api import Results, evaluate, load, train
+from cohac_jax.api import Results, evaluate, load, load_trained, train
 from cohac_jax.config import ConfigError, EnvConfig, HacConfig
 from cohac_jax.detector import DetectorConfig
 from cohac_jax.protocol import ExperimentConfig, ProtocolConfig
@@ -26,6 +26,7 @@ __all__ = [
     "Results",
     "evaluate",
     "load",
+    "load_trained",
     "presets",
     "search",
     "train",

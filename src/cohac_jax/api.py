@@ -180,3 +180,24 @@ def load(path: str) -> Results:
     """A results directory written by `cohac train` or `train(..., out=...)`."""
     d = results.load(path)
     return Results(d["config"], d["tests"], d["train"], d["windows"], d["summary"])
+
+
+def load_trained(path: str) -> Results:
+    """A results directory with its final state restored from the newest checkpoint: `evaluate` and the agent's
+    programs work on it as on the result of `train`. Raises CheckpointError when there is no valid checkpoint."""
+    import os
+
+    from cohac_jax.checkpoint import Checkpointer, CheckpointError, fingerprint
+
+    r = load(path)
+    cfg = ExperimentConfig.from_dict(r.config)
+    ckpt = Checkpointer(os.path.join(path, "checkpoints"))
+    try:
+        step = ckpt.latest()
+        if step is None:
+            raise CheckpointError(f"{path} holds no checkpoint (trained with --no-checkpoint?)")
+        like = protocol.init_state(protocol.build_agent(cfg), cfg)
+        state, _ = ckpt.restore(step, like, fingerprint(cfg.to_dict()))
+    finally:
+        ckpt.close()
+    return Results(cfg, r.tests, r.train, r.windows, r.summary, state)

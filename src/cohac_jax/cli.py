@@ -16,7 +16,7 @@ app = typer.Typer(
     help="CoHAC and its baselines in JAX: hierarchical RL for environments with hidden modes.",
 )
 
-RUN_DEFAULT = "quick"
+RUN_DEFAULT = "main"  # experiments/presets/main.toml
 
 
 def _fail(msg: str) -> None:
@@ -342,19 +342,72 @@ def bench(
 
 @app.command()
 def run(
-    out: Annotated[str | None, typer.Option(help="results directory (default: runs/quick-<time>)")] = None,
+    out: Annotated[str | None, typer.Option(help="results directory (default: runs/main-<time>)")] = None,
     resume: Annotated[bool, typer.Option(help="continue an interrupted run in --out")] = False,
+    smoke: Annotated[bool, typer.Option(help="the preset's tiny variant (seconds; checks the pipeline only)")] = False,
+    jobs: Annotated[
+        int | None, typer.Option(min=1, help="agents trained at once, each in its own process (default: CPU cores)")
+    ] = None,
 ) -> None:
-    """The main job on its built-in default: a SHORT cohac vs hac run on the 2-mode pendulum (CPU, minutes)."""
-    typer.echo("cohac run: a SHORT CPU-sized CoHAC vs HAC comparison on the 2-mode pendulum (preset 'quick').")
-    typer.echo("It shows the pipeline end to end, not the thesis's results: those need `make sweep` (GPU).")
-    p, runs = _resolve(RUN_DEFAULT, None, None, [], [])
+    """The main job: CoHAC, HAC and the oracle on the 2-mode torque-sign pendulum (CPU-sized: minutes).
+
+    Prints a verdict (final test success per agent and mode, the detector's accuracy and switch delays) and
+    writes three figures to <out>/figures/; every agent's config and final checkpoint stay in <out>/<agent>/."""
+    from cohac_jax import main_job
+
+    name = RUN_DEFAULT + ("-smoke" if smoke else "")
+    typer.echo(f"cohac run: CoHAC vs HAC vs the oracle on the 2-mode torque-sign pendulum (preset '{name}').")
+    typer.echo("The torque sign flips every block of episodes: HAC relearns each mode, CoHAC keeps one module each.")
+    p, runs = _resolve(name, None, None, [], [])
     if out is None:
         import time
 
-        out = os.path.join("runs", time.strftime("quick-%Y%m%d-%H%M%S"))  # never overwrites an earlier run
-    _train_preset(p, runs, out, resume, sys.stderr.isatty(), 1)
-    plot(out)
+        out = os.path.join("runs", time.strftime("main-%Y%m%d-%H%M%S"))  # never overwrites an earlier run
+    jobs = min(len(runs), jobs or os.cpu_count() or 1)
+    if jobs == 1:
+        _train_preset(p, runs, out, resume, sys.stderr.isatty(), 1)
+    else:
+        _train_agents_parallel(name, p, [lbl for lbl, _ in runs], out, resume, jobs)
+    typer.echo("\n" + main_job.verdict(out))
+    for path in main_job.figures(out):
+        typer.echo(f"wrote {path}")
+    typer.echo(f"checkpoints and configs: {out}/<agent>/ (checkpoints/, config.json)")
+
+
+def _train_agents_parallel(name: str, p, labels: list[str], out: str, resume: bool, jobs: int) -> None:
+    """Train the agents of preset `name` in `jobs` processes side by side (one agent's program keeps about one
+    CPU core busy: small networks), each logging to <out>/<agent>.log; then print their tables."""
+    import subprocess
+    import time
+
+    from cohac_jax.results import atomic_write_json, load
+
+    os.makedirs(out, exist_ok=True)
+    pending, running, failed = list(labels), [], []
+    while pending or running:
+        while pending and len(running) < jobs:
+            label = pending.pop(0)
+            cmd = [sys.executable, "-m", "cohac_jax.cli", "train", "--preset", name, "--agent", label]
+            cmd += ["--out", out, "--no-progress", *(["--resume"] if resume else [])]
+            log = open(os.path.join(out, f"{label}.log"), "w")
+            running.append((label, subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT), log, time.time()))
+            typer.echo(f"training {label} (log: {log.name})")
+        for item in list(running):
+            label, proc, log, t0 = item
+            if proc.poll() is not None:
+                running.remove(item)
+                log.close()
+                typer.echo(f"{label}: {'done' if proc.returncode == 0 else 'FAILED'} in {time.time() - t0:.0f} s")
+                if proc.returncode != 0:
+                    failed.append(label)
+        time.sleep(0.5)
+    # every child wrote preset.json with its own label: write the whole preset's once they are done
+    meta = {"name": p.name, "figure": p.figure, "title": p.title, "labels": labels}
+    atomic_write_json(os.path.join(out, "preset.json"), meta)
+    if failed:
+        _fail(f"agents failed: {failed} (see their logs in {out}; finished agents are intact, --resume continues)")
+    for label in labels:
+        _print_table(label, load(os.path.join(out, label)))
 
 
 def main() -> None:

@@ -146,6 +146,19 @@ class ExperimentConfig(_Base):
             except ConfigError as e:
                 raise ConfigError(f"ExperimentConfig.population[{k}]: {e}") from None
 
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> ExperimentConfig:
+        """The config of a `to_dict()` (a results directory's config.json), validated again."""
+        sections = {"env": EnvConfig, "hac": HacConfig, "detector": DetectorConfig, "protocol": ProtocolConfig}
+        conv = lambda sec: {k: tuple(v) if isinstance(v, list) else v for k, v in sec.items()}
+        return cls(
+            agent=d["agent"],
+            **{name: c(**conv(d[name])) for name, c in sections.items()},
+            seeds=tuple(d["seeds"]),
+            moduled_level=d.get("moduled_level", 0),
+            population=tuple(d.get("population", ())),
+        )
+
     @property
     def n_settings(self) -> int:
         return max(1, len(self.population))

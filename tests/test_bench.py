@@ -36,3 +36,47 @@ def test_every_workload_builds_at_the_plans_envs_per_run(name, n):
     # it is rounded up to a multiple of N, so a GPU call does not fail at a config check
     cfg = bench.workload_config(name, 1, n, n)
     assert cfg.env.switch_every % n == 0 and 200 <= cfg.env.switch_every < 200 + n
+
+
+def test_hlo_op_counts_finds_loop_bodies_trip_counts_and_nested_ops():
+    import jax
+    import jax.numpy as jnp
+
+    def f(x):
+        def inner(c):  # data-dependent: no known trip count
+            return c[0] * 1.5 + jnp.sin(c[0]), c[1] + 1
+
+        def outer(i, x):
+            x = jnp.tanh(x @ x.T) @ x
+            return jax.lax.while_loop(lambda c: jnp.sum(c[0]) < 1e3 + i, inner, (x, 0))[0]
+
+        return jax.lax.fori_loop(0, 7, outer, x)
+
+    text = jax.jit(f).lower(jnp.ones((4, 4))).compile().as_text()
+    r = bench.hlo_op_counts(text)
+    by_trip = {lp["trip_count"]: lp for lp in r["loops"]}
+    assert 7 in by_trip and None in by_trip, r["loops"]
+    outer, inner = by_trip[7], by_trip[None]
+    assert inner["body_ops"] > 0 and outer["nested_whiles"] == 1
+    # one iteration of the fixed loop runs its own ops plus the nested while's (body and condition, counted once)
+    assert outer["body_ops_inclusive"] > outer["body_ops"] + inner["body_ops"] - 1
+    assert r["summary"]["max_body_ops"] == max(lp["body_ops"] for lp in r["loops"])
+
+
+def test_cli_hlo_stats_prints_the_step_loop(tmp_path):
+    import json
+
+    from typer.testing import CliRunner
+
+    from cohac_jax.cli import app
+
+    out = tmp_path / "hlo.json"
+    args = ["bench", "--workload", "reference-pendulum", "--runs", "1", "--episodes", "1", "--hlo-stats"]
+    res = CliRunner().invoke(app, [*args, "--json", str(out)])
+    assert res.exit_code == 0, res.output
+    (rec,) = json.loads(out.read_text())
+    steps = [lp for lp in rec["loops"] if lp["trip_count"] is None]
+    # the episode's while loop (one primitive step) and the update scan (100 updates per episode) are both there
+    assert len(steps) == 1 and rec["summary"]["step_body_ops"] == steps[0]["body_ops_inclusive"] > 10
+    assert any(lp["trip_count"] == 100 for lp in rec["loops"])
+    assert "one primitive step runs" in res.output and "steps/s" not in res.output

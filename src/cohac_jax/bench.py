@@ -331,8 +331,9 @@ def hlo_op_counts(text: str) -> dict[str, Any]:
     import re
 
     comps: dict[str, dict[str, int]] = {}
-    whiles: list[tuple[str, str, str]] = []  # (computation holding it, condition, body)
+    whiles: list[tuple[str, str, str, int | None]] = []  # (computation holding it, condition, body, trip count)
     branches: list[tuple[str, list[str]]] = []
+    calls: dict[str, list[str]] = {}  # XLA's CPU backend outlines parts of a body (a nested loop, say) into calls
     cur = None
     head = re.compile(r"^(?:ENTRY\s+)?%?([\w.\-]+)\s.*\{$")
     opcode = re.compile(r"\s([a-z][a-z0-9\-]*)\(")
@@ -357,8 +358,13 @@ def hlo_op_counts(text: str) -> dict[str, Any]:
         if op == "while":
             c = re.search(r"condition=%?([\w.\-]+)", s)
             b = re.search(r"body=%?([\w.\-]+)", s)
+            t = re.search(r'known_trip_count":\{"n":"(\d+)"', s)
             if c and b:
-                whiles.append((cur, c.group(1), b.group(1)))
+                whiles.append((cur, c.group(1), b.group(1), int(t.group(1)) if t else None))
+        elif op == "call":
+            t = re.search(r"to_apply=%?([\w.\-]+)", s)
+            if t:
+                calls.setdefault(cur, []).append(t.group(1))
         elif op == "conditional":
             bc = re.search(r"branch_computations=\{([^}]*)\}", s)
             names = [x.strip().lstrip("%") for x in bc.group(1).split(",")] if bc else []
@@ -370,14 +376,44 @@ def hlo_op_counts(text: str) -> dict[str, Any]:
     def kernels(name: str) -> int:
         return sum(n for op, n in comps.get(name, {}).items() if op not in _TRIVIAL_OPS)
 
+    nested: dict[str, list[tuple[str, str, int | None]]] = {}
+    for parent, cond, body, trip in whiles:
+        nested.setdefault(parent, []).append((cond, body, trip))
+
+    def per_iteration(name: str, seen: frozenset = frozenset()) -> int:
+        # ops one execution of `name` runs, nested loops included (times their trip count, 1 if unknown); a
+        # conditional's branches are left out (the detector's window update runs once per window, not per step)
+        if name in seen:
+            return 0
+        seen = seen | {name}
+        n = kernels(name)
+        for callee in calls.get(name, []):
+            n += per_iteration(callee, seen) - 1  # the callee's ops stand for the call op
+        for cond, body, trip in nested.get(name, []):
+            n += (trip or 1) * (per_iteration(body, seen) + per_iteration(cond, seen))
+        return n
+
+    def reached(name: str, seen: frozenset = frozenset()) -> set[str]:
+        # computations that run as part of `name` through calls (not through loops or branches)
+        out = {name}
+        for callee in calls.get(name, []):
+            if callee not in seen:
+                out |= reached(callee, seen | {name})
+        return out
+
     loops = []
-    for parent, cond, body in whiles:
+    for parent, cond, body, trip in whiles:
         ops = {op: n for op, n in comps.get(body, {}).items() if op not in _TRIVIAL_OPS}
+        ops["while"] = sum(len(nested.get(c, [])) for c in reached(body)) or ops.get("while", 0)
+        if not ops["while"]:
+            del ops["while"]
         loops.append(
             {
                 "body": body,
                 "in": parent,
+                "trip_count": trip,  # None: a data-dependent while (the episode loop)
                 "body_ops": kernels(body),
+                "body_ops_inclusive": per_iteration(body),
                 "condition_ops": kernels(cond),
                 "fusions": ops.get("fusion", 0),
                 "custom_calls": ops.get("custom-call", 0),
@@ -407,7 +443,28 @@ def hlo_stats(cfg: ExperimentConfig) -> dict[str, Any]:
     state = protocol.init_state(agent, cfg)
     compiled = protocol.train_chunk.lower(agent, cfg.env.modes, cfg.protocol.envs_per_run, state, modes).compile()
     out = hlo_op_counts(compiled.as_text())
+    step = [lp for lp in out["loops"] if lp["trip_count"] is None]
+    # the episode's while loop is the only data-dependent one: its body is one primitive step of every run
+    out["summary"]["step_body_ops"] = max((lp["body_ops_inclusive"] for lp in step), default=0)
     out["device"] = _device()
     out["agent"] = cfg.agent
     out["runs"] = len(cfg.seeds)
     return out
+
+
+def format_hlo_stats(stats: dict[str, Any], top: int = 8) -> str:
+    """The loops of `hlo_stats` as a table, costliest per iteration first (what `cohac bench --hlo-stats` prints)."""
+    s = stats["summary"]
+    lines = [
+        f"{stats['agent']} x {stats['runs']} runs on {stats['device']}: {s['while_loops']} while loops, "
+        f"{s['total_ops']} ops in all; one primitive step runs {s['step_body_ops']} ops",
+        f"{'trip':>6} {'ops/iter':>9} {'body':>6} {'fusions':>8} {'copies':>7} {'dots':>5} {'custom':>7}  body",
+    ]
+    for lp in sorted(stats["loops"], key=lambda lp: -lp["body_ops_inclusive"])[:top]:
+        trip = "step" if lp["trip_count"] is None else str(lp["trip_count"])
+        ops = lp["by_op"]
+        lines.append(
+            f"{trip:>6} {lp['body_ops_inclusive']:>9} {lp['body_ops']:>6} {lp['fusions']:>8} {ops.get('copy', 0):>7} "
+            f"{ops.get('dot', 0):>5} {lp['custom_calls']:>7}  {lp['body'][:48]}"
+        )
+    return "\n".join(lines)

@@ -305,6 +305,9 @@ def bench(
     runs: Annotated[str, typer.Option(help="run counts, comma-separated (e.g. 1,8,64,256)")] = "1,8",
     episodes: Annotated[int, typer.Option(min=1, help="training episodes per timed chunk")] = 3,
     json_out: Annotated[str | None, typer.Option("--json", help="write one record per run count here")] = None,
+    hlo_stats: Annotated[
+        bool, typer.Option("--hlo-stats", help="print op counts per while-loop body of the compiled chunk; no timing")
+    ] = False,
 ) -> None:
     """Time compiled training chunks (steady state; compile apart) and print steps/s per run and summed."""
     from cohac_jax import bench as B
@@ -318,6 +321,14 @@ def bench(
     except (ValueError, AssertionError):
         _fail(f"--runs {runs!r}: expected positive ints separated by commas, e.g. 1,8,64")
     records = []
+    if hlo_stats:
+        # per-step op counts of the optimized HLO, on any backend (on a GPU each op is at least one kernel launch)
+        for n in counts:
+            records.append(B.hlo_stats(B.workload_config(workload, n, episodes)))
+            typer.echo(B.format_hlo_stats(records[-1]))
+            if json_out:
+                atomic_write_json(json_out, records)
+        return
     typer.echo(
         f"{'runs':>5} {'steps/s/run':>12} {'steps/s total':>14} {'episodes/s':>11} {'compile s':>10} "
         f"{'update share':>13}  device"

@@ -42,13 +42,14 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--levels", type=int, default=3)
     p.add_argument("--buffer-episodes", type=int, default=200)
     p.add_argument("--out", default="docs/results/hac_stationary_pendulum.json")
+    p.add_argument("--matmul-precision", default=None, help="hac.matmul_precision: float32 | tf32 | bfloat16")
     args = p.parse_args(argv)
     if args.episodes % args.test_every:
         p.error("--episodes must be a multiple of --test-every")
 
     cfg = TrainConfig(
         env=EnvConfig(modes="stationary"),
-        hac=HacConfig(levels=args.levels, buffer_episodes=args.buffer_episodes),
+        hac=HacConfig(levels=args.levels, buffer_episodes=args.buffer_episodes, matmul_precision=args.matmul_precision),
         episodes=args.episodes,
     )
     hac = H.setup(cfg)
@@ -71,6 +72,7 @@ def main(argv: list[str] | None = None) -> dict:
         "test_every": args.test_every,
         "test_episodes": args.test_episodes,
         "levels": args.levels,
+        "matmul_precision": H.matmul_precision(cfg.hac),
         "config": cfg.to_dict(),
         "compile_s": round(compile_s, 2),
         "command": "python " + " ".join(shlex.quote(a) for a in [sys.argv[0], *(argv or sys.argv[1:])]),

@@ -10,6 +10,8 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
+MATMUL_PRECISIONS = ("float32", "tf32", "bfloat16")
+
 
 class ConfigError(ValueError):
     """A config field out of range (a ValueError, so callers may catch either)."""
@@ -99,6 +101,10 @@ class HacConfig(_Base):
     updates_per_episode: int = 40
     buffer_episodes: int = 200  # ring capacity per level = this many episodes' worth of its max transitions
     pretrain_episodes: int = 0  # episodes without updates at the start (ant: 25)
+    # matmul precision of the networks (acting and updates): float32 | tf32 | bfloat16; None: the backend's
+    # measured default (`hac.MATMUL_DEFAULTS`, docs/performance.md)
+    matmul_precision: str | None = None
+    steps_per_iteration: int = 1  # primitive steps per iteration of the episode's loop (amortises its predicate)
 
     def __post_init__(self) -> None:
         if isinstance(self.hidden, list):
@@ -119,6 +125,9 @@ class HacConfig(_Base):
         _int(self, "updates_per_episode", 0, 100_000)
         _int(self, "buffer_episodes", 1, 100_000)
         _int(self, "pretrain_episodes", 0)
+        if self.matmul_precision is not None:
+            _choice(self, "matmul_precision", MATMUL_PRECISIONS)
+        _int(self, "steps_per_iteration", 1, 64)
         for name in ("target_networks", "double_q"):
             if not isinstance(getattr(self, name), bool):
                 _fail("HacConfig", name, getattr(self, name), "True or False")

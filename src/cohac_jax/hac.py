@@ -20,7 +20,7 @@ an oracle); plain levels always use module 0.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import partial
+from functools import partial, wraps
 from typing import Any, Protocol
 
 import jax
@@ -135,6 +135,30 @@ def build(
     return Hac(env, cfg, tuple(levels))
 
 
+# `hac.matmul_precision = None` per backend, by measurement (docs/performance.md, "Matmul precision"): on the
+# CPU the three run at the same speed (XLA's CPU dots compute in float32 whatever is asked); on an H200 true
+# float32 is 1.25x slower than tf32, which is JAX's own default there, and bfloat16 gains nothing at these shapes
+MATMUL_DEFAULTS = {"cpu": "float32", "gpu": "tf32", "cuda": "tf32", "rocm": "tf32"}
+# JAX's names; bfloat16 as the algorithm preset, since JAX's "bfloat16" precision runs as TF32 on NVIDIA GPUs
+_JAX_PRECISION = {"float32": "float32", "tf32": "tensorfloat32", "bfloat16": "BF16_BF16_F32"}
+
+
+def matmul_precision(cfg: HacConfig) -> str:
+    """`cfg.matmul_precision` resolved for the default backend."""
+    return cfg.matmul_precision or MATMUL_DEFAULTS.get(jax.default_backend(), "float32")
+
+
+def _at_precision(fn):
+    """Trace `fn(hac, ...)` with every matmul (acting, updates) at the config's precision."""
+
+    @wraps(fn)
+    def traced(hac: Hac, *args, **kwargs):
+        with jax.default_matmul_precision(_JAX_PRECISION[matmul_precision(hac.cfg)]):
+            return fn(hac, *args, **kwargs)
+
+    return traced
+
+
 # ----------------------------------------------------------------------------------------------
 # State
 # ----------------------------------------------------------------------------------------------
@@ -239,25 +263,57 @@ def init_train_state(hac: Hac, key: Array) -> TrainState:
     return TrainState(init_agent(hac, k1), k2, jnp.zeros((), jnp.int32))
 
 
-def _empty_rows(hac: Hac) -> tuple[Rows, ...]:
-    out = []
-    for i, lv in enumerate(hac.levels):
-        R, n = lv.max_rows, lv.nets
-        z = lambda *s, dt=jnp.float32, R=R: jnp.zeros((R, *s), dt)
-        out.append(
-            Rows(
-                obs=z(n.obs_dim),
-                proposed=z(n.action_dim),
-                hindsight=z(n.action_dim),
-                next_obs=z(n.obs_dim),
-                goal=z(hac.goal_dim(i)),
-                achieved=z(hac.goal_dim(i)),
-                penalty=z(dt=bool),
-                seq=z(dt=jnp.int32),
-                module=z(dt=jnp.int32),
+def _row_widths(hac: Hac, i: int) -> tuple[int, ...]:
+    """Widths of level i's `Rows` fields in a packed row, in field order."""
+    n, g = hac.levels[i].nets, hac.goal_dim(i)
+    return (n.obs_dim, n.action_dim, n.action_dim, n.obs_dim, g, g, 1, 1, 1)
+
+
+def _pack_row(row: Rows) -> Array:
+    """One attempt's record as one float32 vector (penalty, seq and module as exact small floats), so an episode's
+    row is one scatter per level instead of one per field."""
+    f = lambda x: jnp.atleast_1d(x).astype(jnp.float32)
+    return jnp.concatenate(
+        [
+            f(x)
+            for x in (
+                row.obs,
+                row.proposed,
+                row.hindsight,
+                row.next_obs,
+                row.goal,
+                row.achieved,
+                row.penalty,
+                row.seq,
+                row.module,
             )
-        )
-    return tuple(out)
+        ]
+    )
+
+
+def _unpack_rows(hac: Hac, i: int, packed: Array) -> Rows:
+    """Packed rows (..., R, width) -> `Rows` (leading axes kept)."""
+    ends = [0]
+    for w in _row_widths(hac, i):
+        ends.append(ends[-1] + w)
+    cols = [packed[..., a:b] for a, b in zip(ends[:-1], ends[1:], strict=True)]
+    obs, proposed, hindsight, next_obs, goal, achieved, penalty, seq, module = cols
+    return Rows(
+        obs,
+        proposed,
+        hindsight,
+        next_obs,
+        goal,
+        achieved,
+        penalty[..., 0] > 0.5,
+        seq[..., 0].astype(jnp.int32),
+        module[..., 0].astype(jnp.int32),
+    )
+
+
+def _empty_rows(hac: Hac) -> tuple[Array, ...]:
+    """One run's packed episode rows: per level (max_rows, width) zeros (unpacked: all fields zero / False)."""
+    return tuple(jnp.zeros((lv.max_rows, sum(_row_widths(hac, i))), jnp.float32) for i, lv in enumerate(hac.levels))
 
 
 def init_episode(hac: Hac, env_params: PyTree, key: Array, train: bool) -> Core:
@@ -296,15 +352,39 @@ def _module_params(tree: PyTree, m: Array | int) -> PyTree:
     return jax.tree_util.tree_map(lambda x: x[m], tree)
 
 
-def _explore(hac: Hac, hp: HacHyper, i: int, key: Array, greedy_action: Array) -> Array:
+def _draws(hac: Hac, keys: list[Array]) -> list[tuple[Array, Array, Array, Array]]:
+    """Every level's random numbers of one training step, drawn in a few batched calls.
+
+    Level i's draws are those of HAC's exploration from `keys[2 i]` (split in three: a uniform action, Gaussian
+    noise, the eps coin) and its subgoal-test coin from `keys[2 i + 1]`: the same keys and values as one call per
+    draw (a vmap of a draw over keys gives the per-key values bit for bit), in 4-6 random-bit computations per
+    step instead of 5 per level (on a CPU each is a loop; on a GPU each is a kernel)."""
+    L = hac.L
+    ks = jnp.stack(keys)
+    sub = jax.vmap(lambda k: jax.random.split(k, 3))(ks[0::2])  # (L, 3, key)
+    coins = jax.vmap(jax.random.uniform)(jnp.concatenate([sub[:, 2], ks[1::2]]))  # eps coins, then test coins
+    uniform, normal = [None] * L, [None] * L
+    shapes: dict[int, list[int]] = {}
+    for i, lv in enumerate(hac.levels):
+        shapes.setdefault(len(lv.lo), []).append(i)
+    for d, idx in shapes.items():  # levels whose actions have the same size share one call per draw
+        lo = jnp.asarray([hac.levels[i].lo for i in idx], jnp.float32)
+        hi = jnp.asarray([hac.levels[i].hi for i in idx], jnp.float32)
+        u = jax.vmap(lambda k, lo, hi, d=d: jax.random.uniform(k, (d,), jnp.float32, lo, hi))(sub[idx, 0], lo, hi)
+        n = jax.vmap(lambda k, d=d: jax.random.normal(k, (d,)))(sub[idx, 1])
+        for j, i in enumerate(idx):
+            uniform[i], normal[i] = u[j], n[j]
+    return [(uniform[i], normal[i], coins[i], coins[L + i]) for i in range(L)]
+
+
+def _explore(hac: Hac, hp: HacHyper, i: int, draws: tuple[Array, Array, Array, Array], greedy_action: Array) -> Array:
     """HAC's exploration: a uniform random action w.p. eps, else Gaussian noise scaled to half-ranges."""
     lv = hac.levels[i]
     lo, hi = jnp.asarray(lv.lo), jnp.asarray(lv.hi)
-    k1, k2, k3 = jax.random.split(key, 3)
-    uniform = jax.random.uniform(k1, lo.shape, jnp.float32, lo, hi)
-    noise = hp.noise * (hi - lo) / 2.0 * jax.random.normal(k2, lo.shape)
+    uniform, normal, coin, _ = draws
+    noise = hp.noise * (hi - lo) / 2.0 * normal
     noisy = jnp.clip(greedy_action + noise, lo, hi)
-    return jnp.where(jax.random.uniform(k3) < hp.random_action_prob, uniform, noisy)
+    return jnp.where(coin < hp.random_action_prob, uniform, noisy)
 
 
 def step(hac: Hac, agent: AgentState, env_params: PyTree, module: Array, context: Array, core: Core, rows, train: bool):
@@ -315,6 +395,7 @@ def step(hac: Hac, agent: AgentState, env_params: PyTree, module: Array, context
     """
     L, H, env = hac.L, hac.cfg.horizon, hac.env
     key, *keys = jax.random.split(core.key, 2 * L + 1)
+    draws = _draws(hac, keys) if train else None
     goals, actions, start_obs = list(core.goals), list(core.actions), list(core.start_obs)
     attempts, greedy, next_test = core.attempts, core.greedy, core.next_test
     seq, obs = core.seq, core.obs
@@ -336,8 +417,8 @@ def step(hac: Hac, agent: AgentState, env_params: PyTree, module: Array, context
         g = goals[i] if lv.goal_input else goals[i][:0]
         a = lv.nets.act(_module_params(agent.levels[i].actor, module[i]), x, g)
         if train:
-            a = jnp.where(greedy[i], a, _explore(hac, agent.hp, i, keys[2 * i], a))
-            test_it = greedy[i] | (jax.random.uniform(keys[2 * i + 1]) < agent.hp.subgoal_test_prob)
+            a = jnp.where(greedy[i], a, _explore(hac, agent.hp, i, draws[i], a))
+            test_it = greedy[i] | (draws[i][3] < agent.hp.subgoal_test_prob)
             next_test = next_test.at[i].set(jnp.where(core.need[i], test_it, next_test[i]))
         actions[i] = jnp.where(core.need[i], a, actions[i])
         start_obs[i] = jnp.where(core.need[i], x, start_obs[i])
@@ -379,7 +460,7 @@ def step(hac: Hac, agent: AgentState, env_params: PyTree, module: Array, context
             )
             record = completes & ~core.done
             idx = jnp.where(record, core.n_rows[i], hac.levels[i].max_rows)  # out of range: dropped
-            rows[i] = jax.tree_util.tree_map(lambda buf, x, idx=idx: buf.at[idx].set(x, mode="drop"), rows[i], row)
+            rows[i] = rows[i].at[idx].set(_pack_row(row), mode="drop")
         limit = attempts[i] >= H
         if i == L - 1 and not train:
             limit = jnp.zeros((), bool)
@@ -495,7 +576,7 @@ def collect(
             return modules
         return modules.at[:, moduled_level].set(jnp.repeat(jax.vmap(tracker.active)(ts), n_envs, axis=0))
 
-    def body(carry):
+    def one_step(carry):
         core, rows, ts, usage, windows, n_windows, it = carry
         running = ~core.done
         mods = current_modules(ts)
@@ -528,9 +609,18 @@ def collect(
                 )
         return core, rows, ts, usage, windows, n_windows, it + 1
 
+    def body(carry):
+        # several primitive steps per iteration: one loop predicate (a device-to-host copy on a GPU) per k steps;
+        # a finished run stands still, so the extra steps at the end change nothing
+        for _ in range(hac.cfg.steps_per_iteration):
+            carry = one_step(carry)
+        return carry
+
     windows_cap = 0 if windows is None else jax.tree_util.tree_leaves(windows)[0].shape[1]
     init = (core, rows, tracker_state, usage, windows, jnp.zeros((n_runs,), jnp.int32), jnp.zeros((), jnp.int32))
     core, rows, ts, usage, windows, n_windows, _ = jax.lax.while_loop(lambda c: jnp.any(~c[0].done), body, init)
+    if train:
+        rows = tuple(_unpack_rows(hac, i, r) for i, r in enumerate(rows))
     return Episode(core, rows, ts, usage, windows, n_windows)
 
 
@@ -668,6 +758,7 @@ def _inputs(hac: Hac, wiring: Wiring, true_mode: Array):
     return modules, context
 
 
+@_at_precision
 def train_episode(hac: Hac, wiring: Wiring, state: TrainState, env_params: PyTree, true_mode: Array, n_envs: int = 1):
     """One training step of every run (batched state): collect, store, learn.
 
@@ -763,6 +854,7 @@ def _subgoal_hit_rate(hac: Hac, i: int, rows: Rows, n_rows: Array) -> Array:
     return jnp.sum(hit & valid, axis=1) / jnp.maximum(n_rows, 1)
 
 
+@_at_precision
 def test_episode(
     hac: Hac, wiring: Wiring, agent: AgentState, tracker_state: PyTree, env_params: PyTree, key: Array, true_mode: Array
 ):

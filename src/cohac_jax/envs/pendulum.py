@@ -98,7 +98,10 @@ class Pendulum(Env):
             w = w + h * qacc
             return (th + h * w, w), None
 
-        (th, w), _ = jax.lax.scan(substep, (state.theta, state.theta_dot), None, length=self.substeps)
+        # unrolled: a rolled substep loop is its own device loop (launches and a predicate copy per substep on a GPU)
+        (th, w), _ = jax.lax.scan(
+            substep, (state.theta, state.theta_dot), None, length=self.substeps, unroll=self.substeps
+        )
         return PendulumState(th, w)
 
     def observe(self, state: PendulumState) -> jax.Array:

@@ -70,7 +70,7 @@ COHAC_OPEN = pytest.mark.xfail(
     strict=False,
     reason="open (session 5): cohac's train and test metrics match the digests at k = 3, but 5 of 106 state leaves "
     "(level 0's ring obs/action, the detector window, its Adam mu) differ at k = 3 and level 0's params at k = 1; "
-    "under investigation (a CPU dot-algorithm choice under the precision context is the first suspect)",
+    "under investigation (not the precision context: without it level 0, the moduled level, still differs at k = 1)",
 )
 
 

@@ -252,4 +252,4 @@ def train(config: TrainConfig, seeds: list[int] | tuple[int, ...], modes: Array 
     if modes is None:
         modes = jnp.zeros((runs, config.episodes), jnp.int32)
     state = jax.vmap(lambda s: init_train_state(hac, jax.random.PRNGKey(s)))(jnp.asarray(seeds))
-    return train_chunk(hac, state, config.episodes, config.env.modes, modes)
+    return train_chunk(hac, state, config.episodes, config.env.table, modes)

@@ -325,6 +325,34 @@ def plot(directory: Annotated[str, typer.Argument(help="a preset results folder,
             typer.echo(f"wrote {path}")
 
 
+@app.command("render")
+def render_cmd(
+    directory: Annotated[str, typer.Argument(help="a preset results folder (first agent by default) or one agent's")],
+    agent: Annotated[str | None, typer.Option(help="which agent of a preset folder")] = None,
+    seed: Annotated[int | None, typer.Option(help="which seed's run (default the first)")] = None,
+    mode: Annotated[int, typer.Option(help="the mode of the episode (0-based)")] = 0,
+    out: Annotated[str | None, typer.Option(help="GIF path (default <agent dir>/render-seedS-modeM.gif)")] = None,
+    every: Annotated[int, typer.Option(min=1, help="draw every k-th primitive step")] = 5,
+    frames: Annotated[int | None, typer.Option(min=1, help="at most this many frames")] = None,
+    fps: Annotated[int, typer.Option(min=1, help="frames per second")] = 20,
+) -> None:
+    """Draw one greedy test episode of a trained run (from its checkpoint) as a GIF (and MP4 with ffmpeg)."""
+    from cohac_jax import render
+    from cohac_jax.checkpoint import CheckpointError
+    from cohac_jax.config import ConfigError
+
+    try:
+        run_ = render.load_run(directory, agent)
+        trace = render.rollout(run_, seed, mode)
+        path = out or os.path.join(run_.directory, f"render-seed{trace.seed}-mode{mode}.gif")
+        written = render.save(trace, path, every, frames, fps)
+    except (render.RenderError, CheckpointError, ConfigError) as e:
+        _fail(str(e))
+    typer.echo(f"{trace.agent} seed {trace.seed} mode {mode}: {trace.steps} steps, success {trace.success}")
+    for p in written:
+        typer.echo(f"wrote {p}")
+
+
 @app.command("presets")
 def presets_cmd(
     show: Annotated[str | None, typer.Option(help="print one preset's resolved configs as JSON")] = None,

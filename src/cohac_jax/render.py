@@ -1,0 +1,326 @@
+"""Pictures of episodes (thesis figures 5.1 and 5.2): one greedy test episode of a trained run, drawn.
+
+Stages, top to bottom:
+  `load_run`   a results directory (a preset's or one agent's) -> config, static agent and one run's state,
+               restored from the newest checkpoint with the same code that resumes a run.
+  `rollout`    one greedy test episode of that run on the host, one jitted `hac.step` per primitive action,
+               with the detector scoring (never learning) as in a test phase: per step the observation,
+               every level's current goal, the true mode and the module the moduled level acted with.
+  `draw_pendulum`  the recorded episode -> an animated GIF (and an MP4 where ffmpeg is present).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+from dataclasses import dataclass
+from functools import partial
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cohac_jax import hac as H
+from cohac_jax import protocol
+from cohac_jax.agents import Agent
+from cohac_jax.envs import mode_params
+from cohac_jax.protocol import ExperimentConfig
+
+PyTree = Any
+RENDER_PHASE = 10_000  # the test-key phase of a rendered episode (as `api.evaluate`): disjoint from training's
+
+
+class RenderError(RuntimeError):
+    """The directory, agent, seed or mode cannot be rendered as asked."""
+
+
+# ----------------------------------------------------------------------------------------------
+# Loading a trained run
+# ----------------------------------------------------------------------------------------------
+def config_from_dict(d: dict) -> ExperimentConfig:
+    """A results directory's config.json -> the ExperimentConfig that wrote it."""
+    from cohac_jax.presets import SECTIONS, _section
+
+    sections = {k: _section(k, d.get(k, {})) for k in SECTIONS}
+    rest = {k: d[k] for k in ("agent", "moduled_level") if k in d}
+    return ExperimentConfig(seeds=tuple(d["seeds"]), population=tuple(d.get("population", ())), **rest, **sections)
+
+
+def run_directory(directory: str, agent: str | None = None) -> str:
+    """The agent's results directory: DIR itself if it holds a run, else DIR/<agent> of a preset directory
+    (its first agent by default)."""
+    if not os.path.isdir(directory):
+        raise RenderError(f"results directory not found: {directory}")
+    preset_file = os.path.join(directory, "preset.json")
+    if os.path.exists(preset_file):
+        with open(preset_file) as f:
+            labels = json.load(f)["labels"]
+        label = labels[0] if agent is None else agent
+        if label not in labels:
+            raise RenderError(f"--agent {agent!r}: not in {directory} (has {labels})")
+        directory = os.path.join(directory, label)
+    if not os.path.exists(os.path.join(directory, "config.json")):
+        raise RenderError(f"{directory} is not a cohac-jax results directory (no config.json, no preset.json)")
+    return directory
+
+
+@dataclass
+class LoadedRun:
+    directory: str
+    config: ExperimentConfig
+    agent: Agent
+    state: H.TrainState  # batched over runs
+    chunk: int  # the checkpoint's chunk
+
+
+def load_run(directory: str, agent: str | None = None) -> LoadedRun:
+    """Config, static agent and the batched state of the newest checkpoint of a results directory."""
+    from cohac_jax.checkpoint import Checkpointer, fingerprint
+
+    run_dir = run_directory(directory, agent)
+    with open(os.path.join(run_dir, "config.json")) as f:
+        raw = json.load(f)
+    cfg = config_from_dict(raw)
+    if agent is not None and os.path.exists(os.path.join(run_dir, "config.json")) and run_dir == directory:
+        if agent != cfg.agent:
+            raise RenderError(f"--agent {agent!r}: {directory} holds a run of agent {cfg.agent!r}")
+    ckpt_dir = os.path.join(run_dir, "checkpoints")
+    if not os.path.isdir(ckpt_dir):
+        raise RenderError(f"{run_dir} has no checkpoints (trained with --no-checkpoint?): nothing to render")
+    built = protocol.build_agent(cfg)
+    like = protocol.init_state(built, cfg)
+    ckpt = Checkpointer(ckpt_dir)
+    try:
+        step = ckpt.latest()
+        if step is None:
+            raise RenderError(f"{ckpt_dir} holds no finished checkpoint: nothing to render")
+        state, meta = ckpt.restore(step, like, fingerprint(raw))
+    finally:
+        ckpt.close()
+    return LoadedRun(run_dir, cfg, built, state, int(meta["chunk"]))
+
+
+# ----------------------------------------------------------------------------------------------
+# One greedy episode, step by step
+# ----------------------------------------------------------------------------------------------
+@dataclass
+class EpisodeTrace:
+    """One recorded episode; arrays have a leading axis of primitive steps T (obs: T + 1, the last after
+    the final action)."""
+
+    env: str
+    obs: np.ndarray  # (T + 1, obs_dim)
+    goals: list[np.ndarray]  # per level (T, goal_dim): the goal each level pursued during step t
+    action: np.ndarray  # (T, action_dim)
+    module: np.ndarray  # (T,) the module the moduled level acted with
+    true_mode: int
+    success: bool
+    thresholds: list[tuple[float, ...]]  # per level, of its goal space
+    agent: str
+    seed: int
+    moduled_level: int
+    meta: dict = dataclasses.field(default_factory=dict)
+
+    @property
+    def steps(self) -> int:
+        return len(self.action)
+
+
+def _pick_run(cfg: ExperimentConfig, seed: int | None) -> int:
+    seeds = cfg.run_seeds
+    if seed is None:
+        return 0
+    if seed not in seeds:
+        raise RenderError(f"--seed {seed}: this run has seeds {sorted(set(seeds))}")
+    return seeds.index(seed)
+
+
+@partial(jax.jit, static_argnums=(0,))
+def _init(agent: Agent, env_params: PyTree, key: jax.Array) -> H.Core:
+    return H.init_episode(agent.hac, env_params, key, False)
+
+
+# one compiled program per agent: the mode, the run and the networks are arguments
+@partial(jax.jit, static_argnums=(0,))
+def _advance(agent: Agent, acting, env_params, modules, context, core: H.Core, ts: PyTree):
+    """One primitive step of a test episode as `hac.collect`'s loop body does it for one run: the moduled
+    level acts with the detector's active module, then the detector scores the transition (no learning)."""
+    tracker, ml = agent.wiring.tracker, agent.wiring.moduled_level
+    mods = modules if tracker is None else modules.at[ml].set(tracker.active(ts))
+    running = ~core.done
+    new, _, (o, a, o2) = H.step(
+        agent.hac, acting, env_params, mods, context, core, tuple(() for _ in agent.hac.levels), False
+    )
+    if tracker is not None:
+        ts = tracker.observe(ts, o, a, o2, running, record=False)
+    return new, ts, mods[ml]
+
+
+def rollout(run: LoadedRun, seed: int | None = None, mode: int = 0, episode: int = 0) -> EpisodeTrace:
+    """One greedy test episode of one run in `mode`, on the host: the real `hac.step` (jitted once, called
+    per primitive action) and, for a detector, its `observe`/`active` exactly as `hac.collect`'s test loop
+    (it scores and switches, never learns), starting from the detector state that training left."""
+    cfg, agent = run.config, run.agent
+    n_modes = cfg.env.n_modes
+    if not (isinstance(mode, int) and 0 <= mode < n_modes):
+        raise RenderError(f"--mode {mode}: the mode set {cfg.env.modes!r} has modes 0..{n_modes - 1}")
+    r = _pick_run(cfg, seed)
+    hac, wiring = agent.hac, agent.wiring
+    one = jax.tree_util.tree_map(lambda x: x[r], run.state)
+    env_params = mode_params(hac.env.mode_table(cfg.env.modes), jnp.asarray(mode))
+    modules, context = H._inputs(hac, wiring, jnp.asarray([mode], jnp.int32))
+    modules, context = modules[0], context[0]
+    # the key a test phase would give this run's episode `episode` in `mode`
+    key = protocol.test_keys(cfg, RENDER_PHASE)[r]
+    key = jax.random.fold_in(jax.random.fold_in(key, mode), episode)
+    acting = H.AgentState(one.agent.levels, (), one.agent.hp)
+    core = _init(agent, env_params, key)
+    ts = one.tracker
+    obs, goals, actions, used = [np.asarray(core.obs)], [], [], []
+    while not bool(core.done):
+        core, ts, m = _advance(agent, acting, env_params, modules, context, core, ts)
+        obs.append(np.asarray(core.obs))
+        goals.append([np.asarray(g) for g in core.goals])  # set top-down at the start of this step
+        actions.append(np.asarray(core.actions[0]))
+        used.append(int(m))
+    return EpisodeTrace(
+        env=cfg.env.name,
+        obs=np.stack(obs),
+        goals=[np.stack([g[i] for g in goals]) for i in range(hac.L)],
+        action=np.stack(actions),
+        module=np.asarray(used),
+        true_mode=mode,
+        success=bool(core.success),
+        thresholds=[lv.thresholds for lv in hac.levels],
+        agent=cfg.agent,
+        seed=cfg.run_seeds[r],
+        moduled_level=wiring.moduled_level,
+        meta={"modes": cfg.env.modes, "n_modes": n_modes, "chunk": run.chunk, "directory": run.directory},
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# Drawing: the pendulum
+# ----------------------------------------------------------------------------------------------
+LEVEL_COLOURS = ("tab:orange", "tab:green", "tab:purple", "tab:brown")
+
+
+def _frames(steps: int, every: int, max_frames: int | None) -> np.ndarray:
+    idx = np.arange(0, steps + 1, every)
+    if idx[-1] != steps:
+        idx = np.append(idx, steps)  # always show the end
+    if max_frames is not None and len(idx) > max_frames:
+        idx = idx[:max_frames]
+    return idx
+
+
+def draw_pendulum(trace: EpisodeTrace, every: int = 5, max_frames: int | None = None):
+    """A matplotlib animation of a pendulum episode: the pole, the end-goal region, each level's current
+    subgoal as a ghost pole, and a strip with the true mode and the moduled level's active module.
+    Returns (figure, update(k) that draws frame k, frame indices); frame k shows the state after `frames[k]`
+    primitive actions."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Wedge
+
+    T, L = trace.steps, len(trace.goals)
+    theta = np.arctan2(trace.obs[:, 1], trace.obs[:, 0])
+    frames = _frames(T, every, max_frames)
+    fig, (ax, strip) = plt.subplots(2, 1, figsize=(4.2, 5.4), gridspec_kw={"height_ratios": [4, 1.1]})
+    ax.set_xlim(-1.25, 1.25)
+    ax.set_ylim(-1.25, 1.25)
+    ax.set_aspect("equal")
+    ax.axis("off")
+    # theta = 0 is upright; x = sin(theta), y = cos(theta)
+    end_goal, end_thr = trace.goals[L - 1][0], trace.thresholds[L - 1]
+    lo, hi = np.degrees(end_goal[0] - end_thr[0]), np.degrees(end_goal[0] + end_thr[0])
+    ax.add_patch(Wedge((0, 0), 1.15, 90 - hi, 90 - lo, color="tab:blue", alpha=0.15, label="end-goal region"))
+    ghosts = []
+    for i in range(L - 1):  # goals[i] is the subgoal level i + 1 set for level i
+        (g,) = ax.plot([], [], "-", lw=5, alpha=0.35, color=LEVEL_COLOURS[i % 4], label=f"level {i + 1} subgoal")
+        ghosts.append(g)
+    (pole,) = ax.plot([], [], "-", lw=6, color="black", solid_capstyle="round")
+    (bob,) = ax.plot([], [], "o", ms=14, color="tab:red")
+    ax.plot([0], [0], "o", ms=6, color="grey")
+    info = ax.text(-1.2, 1.18, "", fontsize=8, va="top", family="monospace")
+    ax.legend(loc="lower left", fontsize=7, frameon=False)
+    title = f"{trace.agent} seed {trace.seed}, mode {trace.true_mode} ({trace.meta.get('modes', '')})"
+    ax.set_title(title + (" - success" if trace.success else " - no success"), fontsize=9)
+
+    t = np.arange(T)
+    strip.step(t, np.full(T, trace.true_mode), where="post", color="tab:blue", lw=2, label="true mode")
+    strip.step(t, trace.module, where="post", color="tab:red", lw=1.2, ls="--", label="active module")
+    top = max(int(trace.module.max()), trace.true_mode, trace.meta.get("n_modes", 1) - 1)
+    strip.set_ylim(-0.4, top + 0.4)
+    strip.set_yticks(range(top + 1))
+    strip.set_xlim(0, max(T, 1))
+    strip.set_xlabel("primitive step", fontsize=8)
+    strip.tick_params(labelsize=7)
+    strip.legend(loc="upper right", fontsize=7, frameon=False, ncol=2)
+    cursor = strip.axvline(0, color="grey", lw=1)
+    fig.tight_layout()
+
+    def update(k: int):
+        s = int(frames[k])
+        x, y = np.sin(theta[s]), np.cos(theta[s])
+        pole.set_data([0, x], [0, y])
+        bob.set_data([x], [y])
+        g_step = min(s, T - 1)
+        for i, g in enumerate(ghosts):
+            a = trace.goals[i][g_step][0]
+            g.set_data([0, np.sin(a)], [0, np.cos(a)])
+        m = trace.module[g_step] if T else 0
+        info.set_text(f"step {s:4d}/{T}  theta {theta[s]:+.2f}  dtheta {trace.obs[s, 2]:+.2f}\nmodule {m}")
+        cursor.set_xdata([s, s])
+        return [pole, bob, info, cursor, *ghosts]
+
+    return fig, update, frames
+
+
+def save(trace: EpisodeTrace, out: str, every: int = 5, max_frames: int | None = None, fps: int = 20) -> list[str]:
+    """Write the episode as an animated GIF at `out` (and an MP4 beside it where ffmpeg is on PATH).
+    Returns the files written."""
+    if trace.env != "pendulum":
+        raise RenderError(f"drawing env {trace.env!r} is not supported yet (pendulum only)")
+    import matplotlib.pyplot as plt
+    from matplotlib.animation import FFMpegWriter, FuncAnimation, PillowWriter
+
+    if every < 1:
+        raise RenderError(f"--every = {every} is invalid: allowed a positive int")
+    fig, update, frames = draw_pendulum(trace, every, max_frames)
+    anim = FuncAnimation(fig, update, frames=len(frames), blit=False)
+    written = []
+    parent = os.path.dirname(os.path.abspath(out))
+    os.makedirs(parent, exist_ok=True)
+    try:
+        tmp = out + ".tmp.gif"  # atomic: a half-written GIF never sits at `out`
+        anim.save(tmp, writer=PillowWriter(fps=fps))
+        os.replace(tmp, out)
+        written.append(out)
+        if shutil.which("ffmpeg"):
+            mp4 = os.path.splitext(out)[0] + ".mp4"
+            tmp = mp4 + ".tmp.mp4"
+            anim.save(tmp, writer=FFMpegWriter(fps=fps))
+            os.replace(tmp, mp4)
+            written.append(mp4)
+    finally:
+        plt.close(fig)
+    return written
+
+
+def save_frame(trace: EpisodeTrace, out: str, step: int, every: int = 1) -> str:
+    """One frame (the state after `step` primitive actions) as a PNG."""
+    import matplotlib.pyplot as plt
+
+    fig, update, frames = draw_pendulum(trace, every)
+    try:
+        update(int(np.searchsorted(frames, min(step, trace.steps))))
+        fig.savefig(out, dpi=100)
+    finally:
+        plt.close(fig)
+    return out

@@ -1,0 +1,80 @@
+"""`cohac render`: a trained smoke run's checkpoint -> one greedy episode, drawn as a GIF."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from PIL import Image
+from typer.testing import CliRunner
+
+from cohac_jax import hac as H
+from cohac_jax import protocol, render
+from cohac_jax.cli import app
+from cohac_jax.envs import mode_params
+
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("render") / "smoke")
+    res = runner.invoke(app, ["train", "--preset", "quick-smoke", "--agent", "cohac", "--out", out, "--no-progress"])
+    assert res.exit_code == 0, res.output
+    return out
+
+
+def test_rollout_is_the_test_episode(trained):
+    """The host-side, step-by-step episode is the compiled test episode: same length, same success."""
+    run = render.load_run(trained)
+    assert run.config.agent == "cohac" and run.agent.wiring.tracker is not None
+    hac, wiring = run.agent.hac, run.agent.wiring
+    table = hac.env.mode_table(run.config.env.modes)
+    first = jax.tree_util.tree_map(lambda x: x[:1], run.state)  # run 0 (seed 0), the one rendered by default
+    for mode in (0, 1):
+        trace = render.rollout(run, mode=mode)
+        key = protocol.test_keys(run.config, render.RENDER_PHASE)[0]
+        key = jax.random.fold_in(jax.random.fold_in(key, mode), 0)
+        modes = jnp.asarray([mode], jnp.int32)
+        params = jax.vmap(lambda m: mode_params(table, m))(modes)
+        _, m = H.test_episode(hac, wiring, first.agent, first.tracker, params, key[None], modes)
+        assert trace.steps == int(m["length"][0])
+        assert trace.success == bool(m["success"][0])
+        # the module the moduled level acted with, step by step, adds up to the episode's usage
+        usage = np.bincount(trace.module, minlength=m["usage"].shape[1])
+        np.testing.assert_array_equal(usage, np.asarray(m["usage"][0]))
+        assert trace.obs.shape == (trace.steps + 1, 3) and len(trace.goals) == hac.L
+        # the top level's goal is the test end goal throughout
+        np.testing.assert_allclose(trace.goals[-1], 0.0)
+
+
+def test_render_writes_a_gif_with_the_frames(trained, tmp_path):
+    gif = str(tmp_path / "ep.gif")
+    res = runner.invoke(app, ["render", trained, "--mode", "1", "--every", "15", "--out", gif])
+    assert res.exit_code == 0, res.output
+    assert f"wrote {gif}" in res.output
+    steps = int(res.output.split(": ")[1].split(" steps")[0])
+    with Image.open(gif) as im:
+        assert im.n_frames == len(render._frames(steps, 15, None))
+        assert im.size[0] > 100 and im.size[1] > 100
+    png = render.save_frame(render.rollout(render.load_run(trained), mode=1), str(tmp_path / "f.png"), step=10)
+    with Image.open(png) as im:
+        assert len(set(np.asarray(im.convert("L")).ravel().tolist())) > 10  # something is drawn
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--mode", "2"], "--mode 2"),
+        (["--seed", "7"], "--seed 7"),
+        (["--agent", "ddpg"], "--agent 'ddpg'"),
+    ],
+)
+def test_render_bad_input_is_a_clear_error(trained, args, message):
+    res = runner.invoke(app, ["render", trained, *args])
+    assert res.exit_code == 2
+    assert message in res.output
+
+
+def test_render_needs_a_results_directory(tmp_path):
+    res = runner.invoke(app, ["render", str(tmp_path)])
+    assert res.exit_code == 2 and "not a cohac-jax results directory" in res.output

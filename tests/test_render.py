@@ -78,3 +78,18 @@ def test_render_bad_input_is_a_clear_error(trained, args, message):
 def test_render_needs_a_results_directory(tmp_path):
     res = runner.invoke(app, ["render", str(tmp_path)])
     assert res.exit_code == 2 and "not a cohac-jax results directory" in res.output
+
+
+def test_ant_frames_show_the_goal_markers():
+    """MuJoCo's offscreen renderer (EGL or OSMesa, in a child process) draws the ant with a red end-goal sphere."""
+    from cohac_jax.envs.ant_reacher import INIT_JOINTS, INIT_QUAT, INIT_Z
+
+    qpos = np.array([[0.0, 0.0, INIT_Z, *INIT_QUAT, *INIT_JOINTS]] * 2, np.float32)
+    markers = np.array([[[5.0, 5.0, 0.5]], [[50.0, 50.0, 0.5]]], np.float32)  # in view, then far out of it
+    try:
+        images, backend = render.ant_images(qpos, markers, 160, 120)
+    except render.RenderError as e:
+        pytest.skip(str(e))  # no OpenGL here: the error names what to install
+    assert images.shape == (2, 120, 160, 3) and backend in render.GL_BACKENDS
+    red = lambda im: int(np.sum((im[..., 0] > 150) & (im[..., 1] < 80) & (im[..., 2] < 80)))
+    assert red(images[0]) > 5 and red(images[1]) == 0

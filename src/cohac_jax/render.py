@@ -6,7 +6,9 @@ Stages, top to bottom:
   `rollout`    one greedy test episode of that run on the host, one jitted `hac.step` per primitive action,
                with the detector scoring (never learning) as in a test phase: per step the observation,
                every level's current goal, the true mode and the module the moduled level acted with.
-  `draw_pendulum`  the recorded episode -> an animated GIF (and an MP4 where ffmpeg is present).
+  `draw_pendulum`  a recorded pendulum episode -> matplotlib frames (pole, goal region, ghost subgoals).
+  `draw_ant`   a recorded ant episode -> MuJoCo offscreen frames (EGL or OSMesa) with goal markers.
+  `save`       either -> an animated GIF (and an MP4 where ffmpeg is present); `save_frame` one PNG.
 """
 
 from __future__ import annotations
@@ -217,6 +219,28 @@ def _frames(steps: int, every: int, max_frames: int | None) -> np.ndarray:
     return idx
 
 
+def _mode_strip(strip, trace: EpisodeTrace):
+    """The strip under an episode: the true mode and the module the moduled level acted with, per step;
+    returns the cursor line that follows the frame."""
+    T = trace.steps
+    t = np.arange(T)
+    strip.step(t, np.full(T, trace.true_mode), where="post", color="tab:blue", lw=2, label="true mode")
+    strip.step(t, trace.module, where="post", color="tab:red", lw=1.2, ls="--", label="active module")
+    top = max(int(trace.module.max()), trace.true_mode, trace.meta.get("n_modes", 1) - 1)
+    strip.set_ylim(-0.4, top + 0.4)
+    strip.set_yticks(range(top + 1))
+    strip.set_xlim(0, max(T, 1))
+    strip.set_xlabel("primitive step", fontsize=8)
+    strip.tick_params(labelsize=7)
+    strip.legend(loc="upper right", fontsize=7, frameon=False, ncol=2)
+    return strip.axvline(0, color="grey", lw=1)
+
+
+def _title(trace: EpisodeTrace) -> str:
+    title = f"{trace.agent} seed {trace.seed}, mode {trace.true_mode} ({trace.meta.get('modes', '')})"
+    return title + (" - success" if trace.success else " - no success")
+
+
 def draw_pendulum(trace: EpisodeTrace, every: int = 5, max_frames: int | None = None):
     """A matplotlib animation of a pendulum episode: the pole, the end-goal region, each level's current
     subgoal as a ghost pole, and a strip with the true mode and the moduled level's active module.
@@ -249,20 +273,9 @@ def draw_pendulum(trace: EpisodeTrace, every: int = 5, max_frames: int | None = 
     ax.plot([0], [0], "o", ms=6, color="grey")
     info = ax.text(-1.2, 1.18, "", fontsize=8, va="top", family="monospace")
     ax.legend(loc="lower left", fontsize=7, frameon=False)
-    title = f"{trace.agent} seed {trace.seed}, mode {trace.true_mode} ({trace.meta.get('modes', '')})"
-    ax.set_title(title + (" - success" if trace.success else " - no success"), fontsize=9)
+    ax.set_title(_title(trace), fontsize=9)
 
-    t = np.arange(T)
-    strip.step(t, np.full(T, trace.true_mode), where="post", color="tab:blue", lw=2, label="true mode")
-    strip.step(t, trace.module, where="post", color="tab:red", lw=1.2, ls="--", label="active module")
-    top = max(int(trace.module.max()), trace.true_mode, trace.meta.get("n_modes", 1) - 1)
-    strip.set_ylim(-0.4, top + 0.4)
-    strip.set_yticks(range(top + 1))
-    strip.set_xlim(0, max(T, 1))
-    strip.set_xlabel("primitive step", fontsize=8)
-    strip.tick_params(labelsize=7)
-    strip.legend(loc="upper right", fontsize=7, frameon=False, ncol=2)
-    cursor = strip.axvline(0, color="grey", lw=1)
+    cursor = _mode_strip(strip, trace)
     fig.tight_layout()
 
     def update(k: int):
@@ -282,17 +295,143 @@ def draw_pendulum(trace: EpisodeTrace, every: int = 5, max_frames: int | None = 
     return fig, update, frames
 
 
+# ----------------------------------------------------------------------------------------------
+# Drawing: the ant reacher (MuJoCo's offscreen renderer)
+# ----------------------------------------------------------------------------------------------
+GL_BACKENDS = ("egl", "osmesa")  # EGL on a GPU machine; OSMesa (Debian's libosmesa6) on a CPU-only one
+MARKER_RGBA = ((0.9, 0.1, 0.1, 0.6), (1.0, 0.55, 0.0, 0.6), (0.1, 0.7, 0.2, 0.6), (0.55, 0.2, 0.8, 0.6))
+
+
+def ant_markers(trace: EpisodeTrace, frames: np.ndarray) -> np.ndarray:
+    """(F, L, 3) marker positions per frame: the end goal (top level's goal), then each level's subgoal
+    (the goal of the level below it: its x, y, z)."""
+    L = len(trace.goals)
+    out = []
+    for s in frames:
+        g = min(int(s), trace.steps - 1)
+        out.append([trace.goals[L - 1][g][:3]] + [trace.goals[i][g][:3] for i in reversed(range(L - 1))])
+    return np.asarray(out, np.float32)
+
+
+def mujoco_images(qpos: np.ndarray, markers: np.ndarray, width: int = 400, height: int = 300) -> np.ndarray:
+    """(F, H, W, 3) uint8 frames of the ant at `qpos` (F, 15) with spheres at `markers` (F, K, 3), drawn by
+    `mujoco.Renderer` with whatever MUJOCO_GL this process started with."""
+    import mujoco
+
+    from cohac_jax.envs.ant_reacher import build_mj_model
+
+    model = build_mj_model()
+    data = mujoco.MjData(model)
+    renderer = mujoco.Renderer(model, height, width)
+    cam = mujoco.MjvCamera()
+    cam.type = mujoco.mjtCamera.mjCAMERA_FREE
+    cam.lookat[:] = (0.0, 0.0, 0.0)
+    cam.distance, cam.elevation, cam.azimuth = 26.0, -70.0, 90.0  # the whole 19 x 19 arena
+    images = []
+    try:
+        for q, ms in zip(qpos, markers, strict=True):
+            data.qpos[:] = q
+            mujoco.mj_forward(model, data)
+            renderer.update_scene(data, cam)
+            scene = renderer.scene
+            for k, pos in enumerate(ms):
+                if scene.ngeom >= scene.maxgeom:
+                    break
+                mujoco.mjv_initGeom(
+                    scene.geoms[scene.ngeom],
+                    mujoco.mjtGeom.mjGEOM_SPHERE,
+                    np.array([0.5 if k == 0 else 0.35, 0.0, 0.0]),
+                    np.asarray(pos, np.float64),
+                    np.eye(3).ravel(),
+                    np.asarray(MARKER_RGBA[k % len(MARKER_RGBA)], np.float32),
+                )
+                scene.ngeom += 1
+            images.append(renderer.render().copy())
+    finally:
+        renderer.close()
+    return np.stack(images)
+
+
+def _images_main(src: str, dst: str) -> None:
+    """Child-process entry (`_ant_images`): MuJoCo picks its GL backend once, at import, from MUJOCO_GL."""
+    with np.load(src) as f:
+        images = mujoco_images(f["qpos"], f["markers"], int(f["width"]), int(f["height"]))
+    np.save(dst, images)
+
+
+def ant_images(qpos: np.ndarray, markers: np.ndarray, width: int = 400, height: int = 300) -> tuple[np.ndarray, str]:
+    """`mujoco_images` with a working GL backend: the one MUJOCO_GL names, else EGL then OSMesa, each tried
+    in a child process (this process imported MuJoCo already, so its backend is fixed). Returns the frames
+    and the backend that drew them; raises RenderError naming what to install when none works."""
+    import subprocess
+    import sys
+    import tempfile
+
+    named = os.environ.get("MUJOCO_GL", "").lower()
+    if named in GL_BACKENDS:
+        return mujoco_images(qpos, markers, width, height), named
+    errors = []
+    with tempfile.TemporaryDirectory() as tmp:
+        src, dst = os.path.join(tmp, "in.npz"), os.path.join(tmp, "out.npy")
+        np.savez(src, qpos=qpos, markers=markers, width=width, height=height)
+        for backend in GL_BACKENDS:
+            env = {**os.environ, "MUJOCO_GL": backend, "PYOPENGL_PLATFORM": backend}
+            code = f"from cohac_jax.render import _images_main; _images_main({src!r}, {dst!r})"
+            p = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+            if p.returncode == 0 and os.path.exists(dst):
+                return np.load(dst), backend
+            errors.append(f"{backend}: {(p.stderr.strip().splitlines() or ['failed'])[-1]}")
+    raise RenderError(
+        "MuJoCo's offscreen renderer found no OpenGL backend: it needs EGL (a GPU driver, libEGL) or OSMesa "
+        "(on Debian/Ubuntu: apt-get install libosmesa6; then MUJOCO_GL=osmesa). Tried " + "; ".join(errors)
+    )
+
+
+def draw_ant(trace: EpisodeTrace, every: int = 5, max_frames: int | None = None, width: int = 400, height: int = 300):
+    """An ant-reacher episode: MuJoCo frames with the end goal (red) and each level's subgoal (orange, green,
+    ...) as spheres, over the true-mode / active-module strip. Returns (figure, update(k), frame indices)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    frames = _frames(trace.steps, every, max_frames)
+    images, backend = ant_images(trace.obs[frames, :15], ant_markers(trace, frames), width, height)
+    fig, (ax, strip) = plt.subplots(
+        2, 1, figsize=(width / 80, height / 80 + 1.3), gridspec_kw={"height_ratios": [4, 1]}
+    )
+    ax.axis("off")
+    ax.set_title(_title(trace), fontsize=9)
+    shown = ax.imshow(images[0])
+    info = ax.text(4, 14, "", fontsize=8, color="white", family="monospace")
+    cursor = _mode_strip(strip, trace)
+    fig.tight_layout()
+
+    def update(k: int):
+        s = int(frames[k])
+        shown.set_data(images[k])
+        m = trace.module[min(s, trace.steps - 1)]
+        info.set_text(f"step {s:4d}/{trace.steps}  module {m}  (MuJoCo, {backend})")
+        cursor.set_xdata([s, s])
+        return [shown, info, cursor]
+
+    return fig, update, frames
+
+
+DRAW = {"pendulum": draw_pendulum, "ant_reacher": draw_ant}
+
+
 def save(trace: EpisodeTrace, out: str, every: int = 5, max_frames: int | None = None, fps: int = 20) -> list[str]:
     """Write the episode as an animated GIF at `out` (and an MP4 beside it where ffmpeg is on PATH).
     Returns the files written."""
-    if trace.env != "pendulum":
-        raise RenderError(f"drawing env {trace.env!r} is not supported yet (pendulum only)")
+    if trace.env not in DRAW:
+        raise RenderError(f"drawing env {trace.env!r} is not supported (have {list(DRAW)})")
     import matplotlib.pyplot as plt
     from matplotlib.animation import FFMpegWriter, FuncAnimation, PillowWriter
 
     if every < 1:
         raise RenderError(f"--every = {every} is invalid: allowed a positive int")
-    fig, update, frames = draw_pendulum(trace, every, max_frames)
+    fig, update, frames = DRAW[trace.env](trace, every, max_frames)
     anim = FuncAnimation(fig, update, frames=len(frames), blit=False)
     written = []
     parent = os.path.dirname(os.path.abspath(out))
@@ -313,13 +452,14 @@ def save(trace: EpisodeTrace, out: str, every: int = 5, max_frames: int | None =
     return written
 
 
-def save_frame(trace: EpisodeTrace, out: str, step: int, every: int = 1) -> str:
+def save_frame(trace: EpisodeTrace, out: str, step: int) -> str:
     """One frame (the state after `step` primitive actions) as a PNG."""
     import matplotlib.pyplot as plt
 
-    fig, update, frames = draw_pendulum(trace, every)
+    step = min(max(step, 0), trace.steps)
+    fig, update, frames = DRAW[trace.env](trace, max(step, 1), 2)  # frames [0, step]: draw only those
     try:
-        update(int(np.searchsorted(frames, min(step, trace.steps))))
+        update(1 if step else 0)
         fig.savefig(out, dpi=100)
     finally:
         plt.close(fig)

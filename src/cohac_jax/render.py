@@ -303,13 +303,13 @@ MARKER_RGBA = ((0.9, 0.1, 0.1, 0.6), (1.0, 0.55, 0.0, 0.6), (0.1, 0.7, 0.2, 0.6)
 
 
 def ant_markers(trace: EpisodeTrace, frames: np.ndarray) -> np.ndarray:
-    """(F, L, 3) marker positions per frame: the end goal (top level's goal), then each level's subgoal
-    (the goal of the level below it: its x, y, z)."""
+    """(F, L, 3) marker positions per frame: the end goal (top level's goal), then level 1's subgoal, level 2's,
+    ... (level i + 1's subgoal is level i's goal: its x, y, z)."""
     L = len(trace.goals)
     out = []
     for s in frames:
         g = min(int(s), trace.steps - 1)
-        out.append([trace.goals[L - 1][g][:3]] + [trace.goals[i][g][:3] for i in reversed(range(L - 1))])
+        out.append([trace.goals[L - 1][g][:3]] + [trace.goals[i][g][:3] for i in range(L - 1)])
     return np.asarray(out, np.float32)
 
 
@@ -326,7 +326,7 @@ def mujoco_images(qpos: np.ndarray, markers: np.ndarray, width: int = 400, heigh
     cam = mujoco.MjvCamera()
     cam.type = mujoco.mjtCamera.mjCAMERA_FREE
     cam.lookat[:] = (0.0, 0.0, 0.0)
-    cam.distance, cam.elevation, cam.azimuth = 26.0, -70.0, 90.0  # the whole 19 x 19 arena
+    cam.distance, cam.elevation, cam.azimuth = 34.0, -80.0, 90.0  # the whole 19 x 19 arena
     images = []
     try:
         for q, ms in zip(qpos, markers, strict=True):
@@ -394,6 +394,7 @@ def draw_ant(trace: EpisodeTrace, every: int = 5, max_frames: int | None = None,
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.patches import Patch
 
     frames = _frames(trace.steps, every, max_frames)
     images, backend = ant_images(trace.obs[frames, :15], ant_markers(trace, frames), width, height)
@@ -403,7 +404,10 @@ def draw_ant(trace: EpisodeTrace, every: int = 5, max_frames: int | None = None,
     ax.axis("off")
     ax.set_title(_title(trace), fontsize=9)
     shown = ax.imshow(images[0])
-    info = ax.text(4, 14, "", fontsize=8, color="white", family="monospace")
+    info = ax.text(4, 14, "", fontsize=8, color="white", family="monospace", bbox={"facecolor": "black", "alpha": 0.6})
+    names = ["end goal"] + [f"level {i + 1} subgoal" for i in range(len(trace.goals) - 1)]
+    handles = [Patch(color=MARKER_RGBA[k % len(MARKER_RGBA)][:3], label=n) for k, n in enumerate(names)]
+    ax.legend(handles=handles, loc="lower right", fontsize=7, framealpha=0.8)
     cursor = _mode_strip(strip, trace)
     fig.tight_layout()
 

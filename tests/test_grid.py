@@ -13,7 +13,7 @@ import tarfile
 import pandas as pd
 import pytest
 
-from cohac_jax import grid, grid_worker, protocol
+from cohac_jax import agents, grid, grid_worker, protocol
 from cohac_jax.config import ConfigError
 from cohac_jax.protocol import RunDirError
 
@@ -45,7 +45,7 @@ def test_detector_free_agents_ignore_the_detector_section():
     is made from) does not depend on the detector section for agents without a detector. That the tables are
     identical is checked end to end below (fig5_5's hac alone vs the grid's job, fig5_3's config)."""
     base = protocol.ExperimentConfig(agent="hac")
-    for agent in grid.DETECTORLESS:
+    for agent in agents.DETECTORLESS:
         a = base.replace(agent=agent)
         b = a.replace(detector=a.detector.replace(max_modules=5, window=77, hidden=(9,), phi=0.9))
         assert protocol.build_agent(a) == protocol.build_agent(b), agent

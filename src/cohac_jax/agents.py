@@ -31,6 +31,16 @@ from cohac_jax.hac import Hac, TrainState, Wiring, build, init_train_state
 
 AGENTS = ("cohac", "hac", "ddpg", "flat_cohac", "oracle", "onehot", "cohac_buffer")
 DETECTOR_AGENTS = ("cohac", "flat_cohac", "cohac_buffer")  # the only agents that build a Detector (`make_agent`)
+DETECTORLESS = tuple(a for a in AGENTS if a not in DETECTOR_AGENTS)  # their build ignores the detector section
+
+
+def canonical(cfg):
+    """The experiment config with the sections its agent never reads set to defaults, so that equal runs compare
+    equal (fig5_3's hac, with that preset's detector section, is fig5_5's hac). `cohac grid` and `cohac sweep
+    --cpu` train each canonical config once; tests/test_grid.py checks the built agents and tables agree."""
+    if cfg.agent in DETECTORLESS:
+        return cfg.replace(detector=DetectorConfig())
+    return cfg
 
 
 @dataclass(frozen=True)

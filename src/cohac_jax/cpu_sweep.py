@@ -27,7 +27,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 
-from cohac_jax.agents import DETECTOR_AGENTS
+from cohac_jax.agents import DETECTOR_AGENTS, canonical
 from cohac_jax.checkpoint import fingerprint
 from cohac_jax.protocol import ExperimentConfig, _lock, plan
 
@@ -54,11 +54,9 @@ class Job:
 
 
 def job_key(cfg: ExperimentConfig) -> str:
-    """What makes two runs the same: the checkpoint fingerprint, without the detector for detector-free agents."""
-    d = cfg.to_dict()
-    if cfg.agent not in DETECTOR_AGENTS:
-        d.pop("detector")
-    return fingerprint(d)[:8]
+    """What makes two runs the same (`cohac grid`'s rule, `agents.canonical`): the fingerprint of the config with
+    the sections its agent never reads at their defaults."""
+    return fingerprint(canonical(cfg).to_dict())[:8]
 
 
 def _figure_order(name: str) -> tuple:

@@ -37,11 +37,12 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
+from cohac_jax.agents import canonical
+from cohac_jax.checkpoint import fingerprint
 from cohac_jax.config import ConfigError
 from cohac_jax.protocol import ExperimentConfig
 
 TABLE_FILES = ("tests.csv", "train.csv", "windows.csv")
-DETECTORLESS = ("hac", "ddpg", "oracle", "onehot")  # agents whose build ignores the detector section
 # the thesis's pendulum grid (fig5_14 is the Ant Reacher: figure 5.14 of the thesis)
 PENDULUM_GRID = ("fig5_3", "fig5_5", "fig5_6", "fig5_9", "fig5_11", "fig5_12", "fig5_13", "beyond")
 
@@ -75,17 +76,6 @@ class Spec:
     agents: tuple[str, ...] = ()
 
 
-def canonical(cfg: ExperimentConfig) -> ExperimentConfig:
-    """The config with the sections its agent never reads set to defaults, so equal agents compare equal
-    (fig5_3's hac, with the preset's detector section, is fig5_5's hac). A test checks that the built
-    agents and their tables are identical."""
-    if cfg.agent in DETECTORLESS:
-        from cohac_jax.detector import DetectorConfig
-
-        return cfg.replace(detector=DetectorConfig())
-    return cfg
-
-
 def resolve(spec: Spec) -> list[Job]:
     """The grid's jobs, in preset order; raises ConfigError naming the preset or option, before any compile."""
     from cohac_jax import presets
@@ -113,7 +103,7 @@ def resolve(spec: Spec) -> list[Job]:
             except ConfigError as e:
                 raise ConfigError(f"preset {name} agent {label}: {e}") from None
             canon = canonical(cfg)
-            key = json.dumps(canon.to_dict(), sort_keys=True, default=list)
+            key = fingerprint(canon.to_dict())
             jobs.setdefault(key, (f"{p.name}-{label}", canon, []))[2].append(Member(p.name, label, cfg))
     missing = sorted(set(spec.agents) - matched)
     if missing:

@@ -60,6 +60,13 @@ def main() -> None:
     ap.add_argument("--set", dest="sets", action="append", default=[], help="SECTION.FIELD=VALUE for every agent")
     ap.add_argument("--smoke", action="store_true", help="the presets' -smoke variants (a CPU check)")
     ap.add_argument("--mps", action="store_true", help="run the workers under CUDA MPS (untested; see mps_start)")
+    ap.add_argument(
+        "--no-precompile",
+        dest="precompile",
+        action="store_false",
+        help="compile inside the grid's process (session 6, H200: 12 programs' compiles from one process's threads "
+        "took over 480 s; the default compiles them first in processes side by side into JAX's disk cache)",
+    )
     a = ap.parse_args()
     mps = mps_start() if a.mps else None
     names = tuple(p + ("-smoke" if a.smoke else "") for p in a.presets.split(",") if p)
@@ -68,7 +75,15 @@ def main() -> None:
     archive = os.path.join(a.ret, "grid.tar.gz")
     t = time.time()
     rec = grid.run_grid(
-        spec, a.out, a.procs, a.budget_s, a.reserve_s, checkpoint=False, archive=archive, archive_every_s=60.0
+        spec,
+        a.out,
+        a.procs,
+        a.budget_s,
+        a.reserve_s,
+        checkpoint=False,
+        archive=archive,
+        archive_every_s=60.0,
+        precompile=a.precompile,
     )
     if mps:
         subprocess.run(["nvidia-cuda-mps-control"], input="quit\n", text=True, env=mps, check=False)

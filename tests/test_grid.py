@@ -101,12 +101,21 @@ def tiny_grid(tmp_path_factory):
     out = tmp_path_factory.mktemp("grid") / "g"
     archive = str(out) + ".tar.gz"
     lines: list[str] = []
-    rec = grid.run_grid(SPEC, str(out), checkpoint=False, archive=archive, echo=lines.append, poll_s=0.2)
-    return str(out), archive, rec, lines
+    cache = str(out) + "-jit-cache"  # a fresh disk cache: what the precompile wrote is all that is in it
+    saved = {k: os.environ.get(k) for k in ("JAX_COMPILATION_CACHE_DIR", "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS")}
+    os.environ.update(JAX_COMPILATION_CACHE_DIR=cache, JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
+    try:
+        rec = grid.run_grid(
+            SPEC, str(out), checkpoint=False, archive=archive, echo=lines.append, poll_s=0.2, precompile=True
+        )
+    finally:
+        for k, v in saved.items():
+            os.environ.pop(k) if v is None else os.environ.__setitem__(k, v)
+    return str(out), archive, rec, lines, cache
 
 
 def test_grid_end_to_end(tiny_grid):
-    out, archive, rec, lines = tiny_grid
+    out, archive, rec, lines, _ = tiny_grid
     assert rec["finished"] and not rec["failed"] and rec["device"] == ["cpu"]
     assert rec["presets"] == ["fig5_3-smoke", "fig5_5-smoke"]
     assert rec["seeds"] == {"fig5_3-smoke": [0, 1], "fig5_5-smoke": [0, 1]}
@@ -133,6 +142,21 @@ def test_grid_end_to_end(tiny_grid):
         names = tar.getnames()
     assert "g/fig5_5-smoke/hac/tests.csv" in names and "g/grid.json" in names
     assert not any("checkpoints" in n for n in names)
+
+
+def test_precompiled_programs_are_the_ones_the_workers_run(tiny_grid):
+    """`--precompile` compiled each job's training chunk and test phase in a process of its own; the workers then
+    found them in the disk cache: had a worker's program differed (another cache key), it would have written
+    a second entry of that program."""
+    out, _, rec, lines, cache = tiny_grid
+    pre = rec["precompile"]
+    assert pre["wall_s"] > 0 and any("precompiled in" in ln for ln in lines)
+    assert sorted(pre["jobs"]) == ["fig5_3-smoke-ddpg", "fig5_3-smoke-hac"]
+    for r in pre["jobs"].values():
+        assert sorted(r["programs"]) == ["init", "test", "train_2"]
+    entries = os.listdir(cache)
+    for prog in ("jit_train_chunk", "jit_test_phase"):
+        assert len([e for e in entries if e.startswith(prog + "-")]) == 2, (prog, entries)  # one per job
 
 
 def test_grid_tables_equal_a_preset_trained_alone(tiny_grid, tmp_path):

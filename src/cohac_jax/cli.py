@@ -252,6 +252,9 @@ def grid_cmd(
     checkpoint: Annotated[bool, typer.Option(help="write checkpoints (--no-checkpoint: tables only)")] = True,
     archive: Annotated[str | None, typer.Option(help="also write a .tar.gz of the tables and figures here")] = None,
     figures: Annotated[bool, typer.Option(help="draw the figures at the end")] = True,
+    precompile: Annotated[
+        bool, typer.Option(help="first compile every program in processes side by side, into JAX's disk cache")
+    ] = False,
 ) -> None:
     """Train every agent of every named preset at the same time on one device (one thread per program); an
     agent several presets share trains once. Tables are written after every chunk."""
@@ -264,7 +267,9 @@ def grid_cmd(
     spec = grid.Spec(names, seeds, episodes, tuple(set_ or ()), tuple(agent or ()))
     try:
         grid.resolve(spec)  # every error before a process starts
-        rec = grid.run_grid(spec, out, procs, budget_s, reserve_s, resume, checkpoint, archive, figures=figures)
+        rec = grid.run_grid(
+            spec, out, procs, budget_s, reserve_s, resume, checkpoint, archive, figures=figures, precompile=precompile
+        )
     except (ConfigError, RunDirError, CheckpointError, FileNotFoundError) as e:
         _fail(str(e))
     typer.echo(

@@ -274,11 +274,14 @@ def run_grid(
     figures: bool = True,
     echo: Any = print,
     poll_s: float = 1.0,
+    precompile: bool = False,
 ) -> dict:
     """Train every job of `spec` at once into `out` and finish (summaries, figures, claims, grid.json,
     archive). `procs`: worker processes, the jobs dealt round-robin, one thread each (default 1). `budget_s`:
     the whole call's wall time; jobs stop cleanly `reserve_s` before it (the finish's time), and a worker
-    still running `0.8 reserve_s` before it is terminated. Returns the grid.json record."""
+    still running `0.8 reserve_s` before it is terminated. `precompile`: first compile every job's programs in
+    processes of their own, side by side, into JAX's persistent cache (JAX_COMPILATION_CACHE_DIR, default
+    `out/_jit_cache`), so that the workers only load them. Returns the grid.json record."""
     from cohac_jax import grid_finish as F
     from cohac_jax.results import atomic_write_json
 
@@ -299,6 +302,10 @@ def run_grid(
     n = 1 if procs is None else min(procs, len(jobs))
     env, workers = _worker_env(), []
     os.makedirs(os.path.join(out, "_jobs"), exist_ok=True)
+    pre_s = None
+    if precompile:
+        env.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(out, "_jit_cache"))
+        pre_s = _precompile(jobs, out, env, deadline, echo)
     for i in range(n):
         names = [j.name for j in jobs[i::n]]
         cmd = [sys.executable, "-m", "cohac_jax.grid_worker", "--dir", out, "--jobs", ",".join(names)]
@@ -309,7 +316,7 @@ def run_grid(
         workers.append((subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env), log))
     gridlog = open(os.path.join(out, "grid.log"), "a")
     echo(f"grid: {len(jobs)} programs for {sum(len(j.members) for j in jobs)} preset agents, {n} processes")
-    shown, last_archive = -1, time.time()
+    shown, last_archive, cut_at_budget = -1, time.time(), False
     try:
         while True:
             alive = [p for p, _ in workers if p.poll() is None]
@@ -333,6 +340,7 @@ def run_grid(
                 break
             now = time.time()
             if budget_s and now > t0 + budget_s - 0.8 * reserve_s:
+                cut_at_budget = True
                 for p in alive:  # a chunk overran the budget: its job keeps the tables of the chunks before
                     p.send_signal(signal.SIGTERM)
                 for p in alive:
@@ -355,7 +363,10 @@ def run_grid(
     for s in states:
         s.poll()
         s.export(out)
-        if s.status in ("waiting", "running"):  # its worker ended without a record: killed or crashed
+        if s.status in ("waiting", "running") and cut_at_budget:  # terminated by us: its finished chunks stand
+            s.status = "cut"
+            s.error = f"terminated at the budget {'while compiling' if s.done_chunks == 0 else 'inside a chunk'}"
+        elif s.status in ("waiting", "running"):  # its worker ended without a record: killed or crashed
             s.status, s.error = "error", f"worker ended (exit status {rc[s.job.name]}) without finishing"
     echo(_progress_line(states, t0, budget_s))
     F.finish_members(states, out)
@@ -365,6 +376,8 @@ def run_grid(
     F.claims(out, states, echo)
     rec = _record(spec, states, t0, procs, budget_s, True)
     rec["finish_s"] = round(time.time() - t_fig, 1)
+    if pre_s is not None:
+        rec["precompile"] = {"wall_s": pre_s, "jobs": _precompile_records(jobs, out)}
     atomic_write_json(os.path.join(out, "grid.json"), rec)
     if archive:
         files = F.write_archive(out, archive)
@@ -372,6 +385,42 @@ def run_grid(
         atomic_write_json(os.path.join(out, "grid.json"), rec)
         F.write_archive(out, archive)  # again, with the final grid.json (the same files, a few bytes longer)
     return rec
+
+
+def _precompile(jobs: list[Job], out: str, env: dict, deadline: float | None, echo: Any) -> float:
+    """One `grid_worker --precompile` process per job, at most os.cpu_count() at once; returns the wall
+    seconds. Past the deadline the rest are terminated (the workers then compile what is missing)."""
+    t0, pending, running = time.time(), list(jobs), []
+    echo(f"grid: compiling {len(jobs)} programs' sets in processes side by side ({env['JAX_COMPILATION_CACHE_DIR']})")
+    while pending or running:
+        while pending and len(running) < (os.cpu_count() or 1):
+            j = pending.pop(0)
+            cmd = [sys.executable, "-m", "cohac_jax.grid_worker", "--dir", out, "--jobs", j.name, "--precompile"]
+            log = open(os.path.join(out, "_jobs", f"precompile-{j.name}.log"), "a")
+            running.append((subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env), log))
+        for p, log in [r for r in running if r[0].poll() is not None]:
+            running.remove((p, log))
+            log.close()
+        if deadline is not None and time.time() > deadline:
+            for p, log in running:
+                p.kill()
+                p.wait()
+                log.close()
+            break
+        time.sleep(0.5)
+    wall = round(time.time() - t0, 1)
+    echo(f"grid: precompiled in {wall} s")
+    return wall
+
+
+def _precompile_records(jobs: list[Job], out: str) -> dict:
+    recs = {}
+    for j in jobs:
+        f = os.path.join(out, "_jobs", j.name, "precompile.json")
+        if os.path.exists(f):
+            with open(f) as fh:
+                recs[j.name] = json.load(fh)
+    return recs
 
 
 def _progress_line(states: list[_JobState], t0: float, budget_s: float | None) -> str:
@@ -382,12 +431,14 @@ def _progress_line(states: list[_JobState], t0: float, budget_s: float | None) -
     if not all(k for _, k in ends) and proj != "compiling":
         proj = f">= {proj} (no test phase measured yet)"
     bad = [s.job.name for s in states if s.status == "error"]
+    cut = [s.job.name for s in states if s.status == "cut"]
     return (
         f"grid {now - t0:7.1f} s | every job past chunk {low.done_chunks}/{len(low.chunks)} "
         f"(slowest {low.job.name}: {low.episodes_done}/{low.job.config.protocol.episodes} episodes) | "
         f"projected finish {proj}"
         + (f" (budget {budget_s:.0f} s)" if budget_s else "")
         + (f" | FAILED: {bad}" if bad else "")
+        + (f" | cut at the budget: {cut}" if cut else "")
     )
 
 
@@ -409,6 +460,7 @@ def _record(spec: Spec, states: list[_JobState], t0: float, procs, budget_s, fin
         "finished": all(s.status == "done" for s in states),
         "final": final,
         "stopped": [s.job.name for s in states if s.status == "stopped"],
+        "cut": {s.job.name: s.error for s in states if s.status == "cut"},  # terminated at the budget by the driver
         "failed": {s.job.name: s.error for s in states if s.status == "error"},
         "projected_wall_s": None if any(e is None for e, _ in ends) else round(max(e for e, _ in ends) - t0, 1),
         "projection_complete": all(k for _, k in ends),

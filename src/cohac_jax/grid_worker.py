@@ -84,6 +84,24 @@ def run_job(job: Job, out: str, deadline: float | None, resume: bool, checkpoint
     return "done"
 
 
+def precompile_jobs(jobs: list[Job], out: str) -> int:
+    """Compile each job's programs into the persistent cache (`cohac_jax.precompile`); write
+    DIR/_jobs/<job>/precompile.json with each program's seconds. Jobs of other config kinds are skipped."""
+    from cohac_jax.precompile import precompile
+    from cohac_jax.protocol import ExperimentConfig
+    from cohac_jax.results import atomic_write_json
+
+    for job in jobs:
+        d = os.path.join(out, "_jobs", job.name)
+        os.makedirs(d, exist_ok=True)
+        if not isinstance(job.config, ExperimentConfig):
+            continue
+        t = time.time()
+        times = precompile(job.config)
+        atomic_write_json(os.path.join(d, "precompile.json"), {"wall_s": round(time.time() - t, 1), "programs": times})
+    return 0
+
+
 def worker_main(argv: list[str] | None = None) -> int:
     """`python -m cohac_jax.grid_worker --dir DIR --jobs A,B [--deadline T] [--resume] [--no-checkpoint]`."""
     ap = argparse.ArgumentParser(prog="cohac_jax.grid_worker")
@@ -92,11 +110,14 @@ def worker_main(argv: list[str] | None = None) -> int:
     ap.add_argument("--deadline", type=float, default=0.0)
     ap.add_argument("--resume", action="store_true")
     ap.add_argument("--no-checkpoint", action="store_true")
+    ap.add_argument("--precompile", action="store_true", help="only compile the jobs' programs into the cache")
     a = ap.parse_args(argv)
     _count_compiles()
     with open(os.path.join(a.dir, "grid_plan.json")) as f:
         spec = Spec(**{k: tuple(v) if isinstance(v, list) else v for k, v in json.load(f)["spec"].items()})
     jobs = {j.name: j for j in resolve(spec)}
+    if a.precompile:
+        return precompile_jobs([jobs[n] for n in a.jobs.split(",")], a.dir)
     failed: list[str] = []
 
     def one(name: str) -> None:

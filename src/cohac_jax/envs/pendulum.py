@@ -83,6 +83,11 @@ class Pendulum(Env):
         (th, w), _ = jax.lax.scan(
             substep, (state.theta, state.theta_dot), None, length=self.substeps, unroll=self.substeps
         )
+        # the barrier makes XLA compute the substeps once, into buffers every consumer reads: without it, the
+        # unrolled chain is recomputed inside each consumer fusion (observation, env-state select, packed row), and
+        # LLVM contracts `w + h * qacc` / `th + h * w` into FMAs in some copies only, so one state read 1 ulp apart
+        # in different places (docs/design.md, "Unrolled substeps"; tests/test_step_identical.py)
+        th, w = jax.lax.optimization_barrier((th, w))
         return PendulumState(th, w)
 
     def observe(self, state: PendulumState) -> jax.Array:

@@ -6,11 +6,20 @@ import pytest
 # Persistent compilation cache: repeated test runs skip most XLA compiles.
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(os.path.dirname(__file__), "..", ".jax_cache"))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+# XLA's CPU backend spends most of a test's time optimising the compiled program (LLVM), not running it: a tiny
+# CoHAC run is ~96 CPU-s at the default level and ~40% of that without the backend's optimisations. The tests
+# check what the programs compute, which the backend's optimisation level does not change beyond rounding, so
+# the suite (and the processes it starts, through the environment) compiles unoptimised. The exception are the
+# tests that compare bits with digests recorded at the default level (BIT_EXACT_MODULES below).
+os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
 
 import jax  # noqa: E402
 
 jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+# modules whose tests compare results bit for bit with digests recorded at XLA's default optimisation level
+BIT_EXACT_MODULES = ("test_step_identical",)
 
 _PEAK_MAPS: dict[str, int] = {}  # module -> memory maps at its end, before its programs are freed
 # Free above this count only: modules share compiled programs (the quick preset's, say), and one module
@@ -45,7 +54,59 @@ def _free_compiled_programs(request):
         free_compiled_programs()
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _default_xla_optimisation_for_bit_exact_modules(request):
+    """The bit-exact modules compile at XLA's default level. The flag is read at each compile but is no part of
+    the jit caches' keys, so the caches are dropped on the way in and out; the persistent cache's key does hold it."""
+    if request.module.__name__ not in BIT_EXACT_MODULES:
+        yield
+        return
+    previous = jax.config.values["jax_disable_most_optimizations"]
+    free_compiled_programs()
+    jax.config.update("jax_disable_most_optimizations", False)
+    try:
+        yield
+    finally:
+        free_compiled_programs()
+        jax.config.update("jax_disable_most_optimizations", previous)
+
+
+def _defines_shared_fixture(module) -> bool:
+    for obj in vars(module).values():
+        marker = getattr(obj, "_fixture_function_marker", None) or getattr(obj, "_pytestfixturefunction", None)
+        if marker is not None and marker.scope != "function":
+            return True
+    return False
+
+
+def pytest_collection_modifyitems(config, items):
+    """Under pytest-xdist (`--dist loadgroup`), every test of a module that defines a module- or wider-scoped
+    fixture (a trained run its tests share, some taken by name at run time) runs on one worker, which builds the
+    fixture once; the other tests go to whichever worker is free."""
+    shared: dict[str, bool] = {}
+    for item in items:
+        module = getattr(item, "module", None)
+        if module is not None and shared.setdefault(module.__name__, _defines_shared_fixture(module)):
+            item.add_marker(pytest.mark.xdist_group(module.__name__))
+
+
+# The suite must end under 15 minutes on the 2-core CI machine; a test (its share of a module's fixture included)
+# above this is listed at the end of the run as one to trim. A report, not an assertion: wall times depend on load.
+SLOW_TEST_S = 60.0
+_TEST_S: dict[str, float] = {}  # test -> setup + call + teardown seconds (under xdist: the controller's view)
+
+
+def pytest_runtest_logreport(report):
+    _TEST_S[report.nodeid] = _TEST_S.get(report.nodeid, 0.0) + report.duration
+
+
 def pytest_terminal_summary(terminalreporter):
+    if _TEST_S:
+        slow = sorted(((s, n) for n, s in _TEST_S.items() if s > SLOW_TEST_S), reverse=True)
+        terminalreporter.write_line(
+            f"test time: {sum(_TEST_S.values()):.0f} s over {len(_TEST_S)} tests (summed over workers); "
+            f"{len(slow)} above the {SLOW_TEST_S:.0f} s budget a test" + "".join(f"\n  {s:6.1f} s {n}" for s, n in slow)
+        )
     if _PEAK_MAPS:
         name, n = max(_PEAK_MAPS.items(), key=lambda kv: kv[1])
         terminalreporter.write_line(

@@ -19,15 +19,17 @@ def test_train_evaluate_load(tmp_path):
 
 
 def test_population_equals_each_setting_alone():
-    """4 settings of traced hyper-parameters as one program give each setting's metrics run alone."""
+    """2 settings of traced hyper-parameters (twelve fields between them) as one program give each setting's
+    metrics run alone. 2 settings x 2 seeds: the shapes of the searches' populations (test_search), so the suite
+    compiles this program once."""
     import numpy as np
 
     cfg = cohac_jax.presets.get("quick-smoke").runs[0][1].replace(seeds=(0, 1))  # cohac
     population = [
-        {"detector.phi": 0.05, "hac.noise": 0.3},
-        {"detector.sigma": 0.2, "detector.alpha": 0.1, "hac.actor_lr": 3e-3},
-        {"detector.lr": 1e-2, "detector.delta": 0.1, "hac.critic_lr": 1e-4, "hac.gamma": 0.9},
-        {"hac.subgoal_test_prob": 0.9, "hac.random_action_prob": 0.6, "detector.window_alpha": 0.5},
+        {"detector.phi": 0.05, "hac.noise": 0.3, "detector.sigma": 0.2, "detector.alpha": 0.1, "hac.actor_lr": 3e-3}
+        | {"hac.subgoal_test_prob": 0.9},
+        {"detector.lr": 1e-2, "detector.delta": 0.1, "hac.critic_lr": 1e-4, "hac.gamma": 0.9}
+        | {"hac.random_action_prob": 0.6, "detector.window_alpha": 0.5},
     ]
     pop = cohac_jax.train(cfg, population=population)
     # another population of the same shapes reuses the compiled programs
@@ -35,10 +37,10 @@ def test_population_equals_each_setting_alone():
 
     programs = (protocol.train_chunk, protocol.test_phase, protocol._init_runs)
     compiled = [f._cache_size() for f in programs]
-    other = [{"detector.phi": 0.3 + 0.1 * k, "hac.tau": 0.01} for k in range(4)]
+    other = [{"detector.phi": 0.3 + 0.1 * k, "hac.tau": 0.01} for k in range(2)]
     cohac_jax.train(cfg, population=other)
     assert [f._cache_size() for f in programs] == compiled
-    assert pop.train["setting"].nunique() == 4 and pop.train["run"].nunique() == 8
+    assert pop.train["setting"].nunique() == 2 and pop.train["run"].nunique() == 4
     parts = pop.settings()
     cols = ["episode", "seed", "length", "success", "critic_loss_0", "steps_module_0", "steps_module_1"]
     for k, setting in enumerate(population):
@@ -71,16 +73,17 @@ def test_population_rejects_bad_settings():
 
 def test_population_with_shape_changing_fields_runs_one_program_per_group():
     """Settings that change shapes (here the detector window) are grouped, one compiled program per group, and
-    each setting still gives what it gives alone; the result keeps the population's order."""
+    each setting still gives what it gives alone; the result keeps the population's order. Window 20 is the
+    preset's own: that group and setting 2 alone reuse the programs of the test above."""
     import numpy as np
 
     from cohac_jax import protocol
 
     cfg = cohac_jax.presets.get("quick-smoke").runs[0][1].replace(seeds=(0, 1))
     population = [
-        {"detector.window": 15, "detector.phi": 0.1},
+        {"detector.window": 20, "detector.phi": 0.1},
         {"detector.window": 30},
-        {"detector.window": 15, "detector.phi": 0.3, "hac.noise": 0.2},
+        {"detector.window": 20, "detector.phi": 0.3, "hac.noise": 0.2},
     ]
     groups = cohac_jax.api.population_groups(cfg, population)
     assert [idx for _, idx in groups] == [[0, 2], [1]]

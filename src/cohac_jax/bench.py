@@ -14,6 +14,7 @@ process, as a ratio.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from typing import Any
 
 import jax
@@ -97,17 +98,22 @@ def bench_training(
     envs_per_run: int = 1,
     max_actions: int | None = None,
     update_share: bool = True,
+    stage: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
     """One timed chunk of `episodes` training episodes per run (`envs_per_run` of them side by side).
 
     `max_actions` shortens episodes (a CPU check of the ant); `update_share=False` skips the second,
-    update-free compile and timing."""
+    update-free compile and timing. `stage(what)` is called as each of the two timings starts (progress)."""
     cfg = workload_config(name, runs, episodes, envs_per_run)
     if max_actions is not None:
         cfg = cfg.replace(env=cfg.env.replace(max_actions=max_actions))
+    if stage is not None:
+        stage(f"runs {runs}: compile and time a chunk")
     compile_s, secs, steps, eps = _time_chunk(cfg)
     share = None
     if update_share:
+        if stage is not None:
+            stage(f"runs {runs}: the same without updates")
         no_upd = cfg.replace(hac=cfg.hac.replace(updates_per_episode=0))
         _, secs0, steps0, _ = _time_chunk(no_upd)
         # the no-update variant may run episodes of other lengths: compare time per primitive step

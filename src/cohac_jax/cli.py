@@ -18,6 +18,16 @@ app = typer.Typer(
 
 RUN_DEFAULT = "main"  # experiments/presets/main.toml
 
+# every long command's quiet flag, one name everywhere: on a terminal a bar, elsewhere (a log) plain lines now and then
+Progress = Annotated[
+    bool,
+    typer.Option(
+        "--progress/--no-progress",
+        " /--quiet",
+        help="show progress: a bar on a terminal, plain lines in a log (--quiet / --no-progress: none)",
+    ),
+]
+
 
 def _fail(msg: str) -> None:
     typer.secho(f"error: {msg}", fg=typer.colors.RED, err=True)
@@ -131,7 +141,7 @@ def train(
     checkpoint_every: Annotated[int, typer.Option(min=1, help="checkpoint every N chunks")] = 1,
     checkpoint: Annotated[bool, typer.Option(help="write checkpoints (--no-checkpoint: tables only)")] = True,
     devices: Annotated[int | None, typer.Option(help="local devices to shard the runs over (default all)")] = None,
-    progress: Annotated[bool, typer.Option(help="show a progress bar")] = True,
+    progress: Progress = True,
 ) -> None:
     """Train every agent of a preset; results, checkpoints and a summary go to --out/<agent>/."""
     p, runs = _resolve(preset, seeds, episodes, set_ or [], agent or [], first_seed)
@@ -145,7 +155,7 @@ def sweep(
     only: Annotated[list[str] | None, typer.Option(help="only these presets (default: all)")] = None,
     seeds: Annotated[int | None, typer.Option(help="seeds per preset (default: the preset's)")] = None,
     resume: Annotated[bool, typer.Option(help="continue interrupted runs")] = False,
-    progress: Annotated[bool, typer.Option()] = True,
+    progress: Progress = True,
     jobs: Annotated[int, typer.Option(min=1, help="presets trained at once, each in its own process")] = 1,
     cpu: Annotated[
         bool, typer.Option(help="the CPU-size grid (-cpu presets, shared agents trained once; always resumes)")
@@ -157,7 +167,7 @@ def sweep(
     from cohac_jax import presets
 
     if cpu:
-        _sweep_cpu(out, only or [], jobs, collect, figures)
+        _sweep_cpu(out, only or [], jobs, collect, figures, progress)
         return
     names = [n for n in presets.names() if n.endswith("-smoke") == smoke and not n.endswith("-cpu")]
     if only:
@@ -169,15 +179,19 @@ def sweep(
     for name in names:  # validate every preset before anything runs
         _resolve(name, seeds, None, [], [])
     if jobs == 1:
-        for name in names:
+        for i, name in enumerate(names):
             p, runs = _resolve(name, seeds, None, [], [])
+            if progress:  # presets done of total; each agent's own bar follows
+                typer.echo(f"sweep: preset {i + 1}/{len(names)} {name} ({i} done)", err=True)
             _train_preset(p, runs, os.path.join(out, name), resume, progress, 1)
     else:
-        _sweep_parallel(names, out, seeds, resume, jobs)
+        _sweep_parallel(names, out, seeds, resume, jobs, progress)
     plot(out)
 
 
-def _sweep_cpu(out: str, only: list[str], jobs: int, collect: str | None, figures: str | None) -> None:
+def _sweep_cpu(
+    out: str, only: list[str], jobs: int, collect: str | None, figures: str | None, progress: bool = True
+) -> None:
     """The -cpu grid (`cpu_sweep.sweep`): jobs in order, `jobs` at a time, each resuming its directory."""
     from cohac_jax import cpu_sweep
     from cohac_jax.config import ConfigError
@@ -189,47 +203,56 @@ def _sweep_cpu(out: str, only: list[str], jobs: int, collect: str | None, figure
     if unknown:
         _fail(f"--only {unknown}: unknown presets; available: {names}")
     try:
-        failed = cpu_sweep.sweep(out, jobs, collect, figures, wanted or None)
+        failed = cpu_sweep.sweep(out, jobs, collect, figures, wanted or None, progress=progress)
     except (ConfigError, RunDirError) as e:
         _fail(str(e))
     if failed:
         _fail(f"jobs failed: {failed} (their output is above; finished jobs are intact; rerun to resume)")
 
 
-def _sweep_parallel(names: list[str], out: str, seeds: int | None, resume: bool, jobs: int) -> None:
+def _sweep_parallel(
+    names: list[str], out: str, seeds: int | None, resume: bool, jobs: int, progress: bool = True
+) -> None:
     """Train presets in `jobs` separate processes (XLA compiles mostly on one core: a sweep of small
-    presets is compile-bound, so processes side by side use the other cores)."""
+    presets is compile-bound, so processes side by side use the other cores), each logging to <out>/<preset>.log;
+    progress: one row per running preset (its current agent's episodes) and a line per preset done."""
     import subprocess
+    import time
 
-    pending, running, failed = list(names), [], []
-    while pending or running:
-        while pending and len(running) < jobs:
-            name = pending.pop(0)
-            cmd = [
-                sys.executable,
-                "-m",
-                "cohac_jax.cli",
-                "train",
-                "--preset",
-                name,
-                "--out",
-                os.path.join(out, name),
-                "--no-progress",
-            ]
-            cmd += ["--seeds", str(seeds)] if seeds is not None else []
-            cmd += ["--resume"] if resume else []
-            running.append((name, subprocess.Popen(cmd)))
-        for name, proc in list(running):
-            if proc.poll() is not None:
-                running.remove((name, proc))
-                if proc.returncode != 0:
-                    failed.append(name)
-        if running:
-            import time
+    from cohac_jax.progress import STATUS_FILE, Board
 
-            time.sleep(0.5)
+    board = Board(progress)
+    os.makedirs(out, exist_ok=True)
+    pending, running, failed, done = list(names), [], [], 0
+    try:
+        while pending or running:
+            while pending and len(running) < jobs:
+                name = pending.pop(0)
+                cmd = [sys.executable, "-m", "cohac_jax.cli", "train", "--preset", name]
+                cmd += ["--out", os.path.join(out, name), *([] if progress else ["--no-progress"])]
+                cmd += ["--seeds", str(seeds)] if seeds is not None else []
+                cmd += ["--resume"] if resume else []
+                log = open(os.path.join(out, f"{name}.log"), "w")
+                running.append((name, subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT), log))
+                board.watch(name, os.path.join(out, name, "*", STATUS_FILE))
+            for item in list(running):
+                name, proc, log = item
+                if proc.poll() is not None:
+                    running.remove(item)
+                    log.close()
+                    board.done(name)
+                    done += 1
+                    ok = proc.returncode == 0
+                    board.echo(f"sweep: {name} {'done' if ok else 'FAILED'} ({done}/{len(names)} presets finished)")
+                    if not ok:
+                        failed.append(name)
+            board.refresh()
+            if running:
+                time.sleep(0.5)
+    finally:
+        board.close()
     if failed:
-        _fail(f"presets failed: {failed} (their output is above; finished presets are intact)")
+        _fail(f"presets failed: {failed} (see their logs {out}/<preset>.log; finished presets are intact)")
 
 
 @app.command("grid")
@@ -252,6 +275,7 @@ def grid_cmd(
     checkpoint: Annotated[bool, typer.Option(help="write checkpoints (--no-checkpoint: tables only)")] = True,
     archive: Annotated[str | None, typer.Option(help="also write a .tar.gz of the tables and figures here")] = None,
     figures: Annotated[bool, typer.Option(help="draw the figures at the end")] = True,
+    progress: Progress = True,
 ) -> None:
     """Train every agent of every named preset at the same time on one device (one thread per program); an
     agent several presets share trains once. Tables are written after every chunk."""
@@ -264,7 +288,9 @@ def grid_cmd(
     spec = grid.Spec(names, seeds, episodes, tuple(set_ or ()), tuple(agent or ()))
     try:
         grid.resolve(spec)  # every error before a process starts
-        rec = grid.run_grid(spec, out, procs, budget_s, reserve_s, resume, checkpoint, archive, figures=figures)
+        rec = grid.run_grid(
+            spec, out, procs, budget_s, reserve_s, resume, checkpoint, archive, figures=figures, progress=progress
+        )
     except (ConfigError, RunDirError, CheckpointError, FileNotFoundError) as e:
         _fail(str(e))
     typer.echo(
@@ -295,7 +321,7 @@ def search_cmd(
     set_: Annotated[list[str] | None, typer.Option("--set", help="override SECTION.FIELD=VALUE (repeatable)")] = None,
     smoke: Annotated[bool, typer.Option(help="the preset's CPU-sized smoke variant")] = False,
     out: Annotated[str | None, typer.Option(help="folder for each batch's tables and trials.csv")] = None,
-    progress: Annotated[bool, typer.Option(help="a line per batch and a training bar")] = True,
+    progress: Progress = True,
     top: Annotated[int, typer.Option(min=1, help="rows of the printed table")] = 10,
 ) -> None:
     """Tune population fields of one preset agent with Optuna; each batch of trials is one compiled population.
@@ -374,6 +400,7 @@ def render_cmd(
     every: Annotated[int, typer.Option(min=1, help="draw every k-th primitive step")] = 5,
     frames: Annotated[int | None, typer.Option(min=1, help="at most this many frames")] = None,
     fps: Annotated[int, typer.Option(min=1, help="frames per second")] = 20,
+    progress: Progress = True,
 ) -> None:
     """Draw one greedy test episode of a trained run (from its checkpoint) as a GIF (and MP4 with ffmpeg)."""
     from cohac_jax import render
@@ -382,9 +409,11 @@ def render_cmd(
 
     try:
         run_ = render.load_run(directory, agent)
+        if progress:  # the one stage without a bar: compiling the episode is most of it
+            typer.echo(f"render: {run_.directory}: one greedy test episode in mode {mode} (compiles first)", err=True)
         trace = render.rollout(run_, seed, mode)
         path = out or os.path.join(run_.directory, f"render-seed{trace.seed}-mode{mode}.gif")
-        written = render.save(trace, path, every, frames, fps)
+        written = render.save(trace, path, every, frames, fps, progress)
     except (render.RenderError, CheckpointError, ConfigError) as e:
         _fail(str(e))
     typer.echo(f"{trace.agent} seed {trace.seed} mode {mode}: {trace.steps} steps, success {trace.success}")
@@ -418,10 +447,11 @@ def bench(
     hlo_stats: Annotated[
         bool, typer.Option("--hlo-stats", help="print op counts per while-loop body of the compiled chunk; no timing")
     ] = False,
+    progress: Progress = True,
 ) -> None:
     """Time compiled training chunks (steady state; compile apart) and print steps/s per run and summed."""
     from cohac_jax import bench as B
-    from cohac_jax.results import atomic_write_json
+    from cohac_jax.progress import Progress as Bar
 
     if workload not in B.WORKLOADS:
         _fail(f"--workload {workload!r}: allowed {list(B.WORKLOADS)}")
@@ -431,29 +461,50 @@ def bench(
     except (ValueError, AssertionError):
         _fail(f"--runs {runs!r}: expected positive ints separated by commas, e.g. 1,8,64")
     records = []
+    # stages done of total: per run count, the timed chunk and its update-free twin (and the ant's env step)
+    per_count = 1 if hlo_stats else 2 + (workload == "ant")
+    bar = Bar(len(counts) * per_count, f"bench {workload}", unit="stage", enabled=progress)
+    stages = [0]
+
+    def stage(what: str) -> None:
+        bar.update(stages[0], [what])
+        stages[0] += 1
+
+    try:
+        _bench(B, workload, counts, episodes, json_out, hlo_stats, records, stage, bar.echo)
+        bar.update(stages[0])
+    finally:
+        bar.close()
+
+
+def _bench(B, workload: str, counts: list[int], episodes: int, json_out, hlo_stats: bool, records, stage, echo):
+    from cohac_jax.results import atomic_write_json
+
     if hlo_stats:
         # per-step op counts of the optimized HLO, on any backend (on a GPU each op is at least one kernel launch)
         for n in counts:
+            stage(f"runs {n}: compile and count ops")
             records.append(B.hlo_stats(B.workload_config(workload, n, episodes)))
-            typer.echo(B.format_hlo_stats(records[-1]))
+            echo(B.format_hlo_stats(records[-1]))
             if json_out:
                 atomic_write_json(json_out, records)
         return
-    typer.echo(
+    echo(
         f"{'runs':>5} {'steps/s/run':>12} {'steps/s total':>14} {'episodes/s':>11} {'compile s':>10} "
         f"{'update share':>13}  device"
     )
     for n in counts:
-        r = B.bench_training(workload, n, episodes)
+        r = B.bench_training(workload, n, episodes, stage=stage)
         records.append(r)
-        typer.echo(
+        echo(
             f"{n:>5} {r['steps_per_s_per_run']:>12.0f} {r['steps_per_s_total']:>14.0f} "
             f"{r['episodes_per_s']:>11.2f} {r['compile_s']:>10.1f} {r['update_share']:>13.2f}  {r['device']}"
         )
         if workload == "ant":
+            stage(f"runs {n}: the env step alone")
             s = B.bench_ant_step(n)
             records.append(s)
-            typer.echo(
+            echo(
                 f"      env step alone: {s['ours_physics_steps_per_s_total']:.0f} physics steps/s, raw mjx "
                 f"{s['raw_mjx_physics_steps_per_s_total']:.0f} (ratio {s['ours_vs_raw']:.2f})"
             )
@@ -507,6 +558,7 @@ def run(
     jobs: Annotated[
         int | None, typer.Option(min=1, help="agents trained at once, each in its own process (default: CPU cores)")
     ] = None,
+    progress: Progress = True,
 ) -> None:
     """The main job: CoHAC, HAC and the oracle on the 2-mode torque-sign pendulum (CPU-sized: minutes).
 
@@ -524,42 +576,54 @@ def run(
         out = os.path.join("runs", time.strftime("main-%Y%m%d-%H%M%S"))  # never overwrites an earlier run
     jobs = min(len(runs), jobs or os.cpu_count() or 1)
     if jobs == 1:
-        _train_preset(p, runs, out, resume, sys.stderr.isatty(), 1)
+        _train_preset(p, runs, out, resume, progress, 1)
     else:
-        _train_agents_parallel(name, p, [lbl for lbl, _ in runs], out, resume, jobs)
+        _train_agents_parallel(name, p, [lbl for lbl, _ in runs], out, resume, jobs, progress)
     typer.echo("\n" + main_job.verdict(out))
     for path in main_job.figures(out):
         typer.echo(f"wrote {path}")
     typer.echo(f"checkpoints and configs: {out}/<agent>/ (checkpoints/, config.json)")
 
 
-def _train_agents_parallel(name: str, p, labels: list[str], out: str, resume: bool, jobs: int) -> None:
+def _train_agents_parallel(
+    name: str, p, labels: list[str], out: str, resume: bool, jobs: int, progress: bool = True
+) -> None:
     """Train the agents of preset `name` in `jobs` processes side by side (one agent's program keeps about one
-    CPU core busy: small networks), each logging to <out>/<agent>.log; then print their tables."""
+    CPU core busy: small networks), each logging to <out>/<agent>.log (with its progress as plain lines); this
+    process shows one row per agent, read from the status file each one's run writes; then print their tables."""
     import subprocess
     import time
 
+    from cohac_jax.progress import STATUS_FILE, Board
     from cohac_jax.results import atomic_write_json, load
 
     os.makedirs(out, exist_ok=True)
+    board = Board(progress)
     pending, running, failed = list(labels), [], []
-    while pending or running:
-        while pending and len(running) < jobs:
-            label = pending.pop(0)
-            cmd = [sys.executable, "-m", "cohac_jax.cli", "train", "--preset", name, "--agent", label]
-            cmd += ["--out", out, "--no-progress", *(["--resume"] if resume else [])]
-            log = open(os.path.join(out, f"{label}.log"), "w")
-            running.append((label, subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT), log, time.time()))
-            typer.echo(f"training {label} (log: {log.name})")
-        for item in list(running):
-            label, proc, log, t0 = item
-            if proc.poll() is not None:
-                running.remove(item)
-                log.close()
-                typer.echo(f"{label}: {'done' if proc.returncode == 0 else 'FAILED'} in {time.time() - t0:.0f} s")
-                if proc.returncode != 0:
-                    failed.append(label)
-        time.sleep(0.5)
+    try:
+        while pending or running:
+            while pending and len(running) < jobs:
+                label = pending.pop(0)
+                cmd = [sys.executable, "-m", "cohac_jax.cli", "train", "--preset", name, "--agent", label]
+                cmd += ["--out", out, *([] if progress else ["--no-progress"]), *(["--resume"] if resume else [])]
+                log = open(os.path.join(out, f"{label}.log"), "w")
+                proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
+                running.append((label, proc, log, time.time()))
+                board.watch(label, os.path.join(out, label, STATUS_FILE))
+                board.echo(f"training {label} (log: {log.name})")
+            for item in list(running):
+                label, proc, log, t0 = item
+                if proc.poll() is not None:
+                    running.remove(item)
+                    log.close()
+                    board.done(label)
+                    board.echo(f"{label}: {'done' if proc.returncode == 0 else 'FAILED'} in {time.time() - t0:.0f} s")
+                    if proc.returncode != 0:
+                        failed.append(label)
+            board.refresh()
+            time.sleep(0.5)
+    finally:
+        board.close()
     # every child wrote preset.json with its own label: write the whole preset's once they are done
     meta = {"name": p.name, "figure": p.figure, "title": p.title, "labels": labels}
     atomic_write_json(os.path.join(out, "preset.json"), meta)

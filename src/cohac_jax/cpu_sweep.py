@@ -232,14 +232,17 @@ def write_status(jobs: list[Job], out: str) -> list[dict]:
 # ----------------------------------------------------------------------------------------------
 # Running
 # ----------------------------------------------------------------------------------------------
-def run_job(preset: str, label: str, run_dir: str) -> None:
-    """Train one job (resuming whatever `run_dir` holds), appending one timing line per chunk."""
+def run_job(preset: str, label: str, run_dir: str, progress: bool = True) -> None:
+    """Train one job (resuming whatever `run_dir` holds), appending one timing line per chunk; `progress`: print a
+    line per chunk too (episodes, the newest test success per mode, the detector's live modules)."""
     from cohac_jax import presets, protocol
+    from cohac_jax import progress as P
 
     cfg = dict(presets.get(preset).runs)[label]
     os.makedirs(run_dir, exist_ok=True)
     log = open(os.path.join(run_dir, TIMING), "a")
     last = [time.time(), time.process_time()]  # the first chunk's includes building, restoring and compiling
+    shown: dict = {}
 
     def on_chunk(k, c, m) -> None:
         now, cpu = time.time(), time.process_time()  # process time: all threads, the cost apart from the load
@@ -248,8 +251,17 @@ def run_job(preset: str, label: str, run_dir: str) -> None:
         log.write(json.dumps(rec) + "\n")
         log.flush()
         last[:] = now, cpu
+        live = P.live_from_windows(m) if c.kind == "train" else None
+        if live is not None:  # a chunk that closed no window in some run keeps the previous count
+            shown["live"] = live
+        if c.kind == "test":
+            shown["test"] = P.test_success(m)
         what = f"episodes {c.start}-{c.start + c.n}" if c.kind == "train" else f"test phase after {c.start}"
-        print(f"[{time.strftime('%H:%M:%S')}] {preset}/{label}: {what} in {rec['wall_s']:.0f} s", flush=True)
+        what += f" of {cfg.protocol.episodes}"
+        line = " | ".join([f"[{time.strftime('%H:%M:%S')}] {preset}/{label}: {what} in {rec['wall_s']:.0f} s"]
+                          + P.status_parts(**shown))  # fmt: skip
+        if progress:
+            print(line, flush=True)
 
     try:
         protocol.run(cfg, out=run_dir, resume=True, progress=False, on_chunk=on_chunk)
@@ -258,9 +270,15 @@ def run_job(preset: str, label: str, run_dir: str) -> None:
 
 
 def sweep(
-    out: str, jobs: int = 1, collect_to: str | None = None, figures: str | None = None, names: list[str] | None = None
+    out: str,
+    jobs: int = 1,
+    collect_to: str | None = None,
+    figures: str | None = None,
+    names: list[str] | None = None,
+    progress: bool = True,
 ) -> list[str]:
-    """Train the grid's jobs, `jobs` processes at a time, in order; returns the jobs that failed."""
+    """Train the grid's jobs, `jobs` processes at a time, in order; returns the jobs that failed. `progress`: the
+    jobs print a line per chunk (False: only the start, end and status table of each job)."""
     grid = make_jobs(names)
     os.makedirs(os.path.join(out, "agents"), exist_ok=True)
     lock = _lock(out)  # noqa: F841 (held for the sweep's lifetime: a second sweep of `out` is refused)
@@ -291,6 +309,7 @@ def sweep(
                 link_uses(j, out)
                 run_dir = os.path.join(out, "agents", j.dirname)
                 cmd = [sys.executable, "-m", "cohac_jax.cpu_sweep", "job", j.preset, j.label, run_dir]
+                cmd += [] if progress else ["--quiet"]
                 print(f"[{time.strftime('%H:%M:%S')}] start {j.dirname} (used by {j.uses})", flush=True)
                 running.append((j, subprocess.Popen(cmd)))
             time.sleep(2.0)
@@ -302,7 +321,9 @@ def sweep(
                     failed.append(j.dirname)
                     print(f"[{time.strftime('%H:%M:%S')}] FAILED {j.dirname} (exit {proc.returncode})", flush=True)
                 else:
-                    print(f"[{time.strftime('%H:%M:%S')}] done {j.dirname}", flush=True)
+                    n_done = sum(finished(os.path.join(out, "agents", g.dirname)) for g in grid)
+                    stamp = time.strftime("%H:%M:%S")
+                    print(f"[{stamp}] done {j.dirname} ({n_done}/{len(grid)} jobs done)", flush=True)
                 after_job()
     finally:
         signal.signal(signal.SIGTERM, previous)
@@ -310,12 +331,12 @@ def sweep(
 
 
 def main(argv: list[str]) -> None:
-    if len(argv) == 4 and argv[0] == "job":
-        run_job(*argv[1:])
+    if len(argv) in (4, 5) and argv[0] == "job" and argv[4:] in ([], ["--quiet"]):
+        run_job(*argv[1:4], progress=argv[4:] != ["--quiet"])
     elif len(argv) == 2 and argv[0] == "status":
         print(status_table(write_status(make_jobs(), argv[1])))
     else:
-        raise SystemExit("usage: python -m cohac_jax.cpu_sweep job PRESET LABEL RUN_DIR | status OUT")
+        raise SystemExit("usage: python -m cohac_jax.cpu_sweep job PRESET LABEL RUN_DIR [--quiet] | status OUT")
 
 
 if __name__ == "__main__":

@@ -284,12 +284,16 @@ def run_grid(
     figures: bool = True,
     echo: Any = print,
     poll_s: float = 1.0,
+    progress: bool = True,
 ) -> dict:
     """Train every job of `spec` at once into `out` and finish (summaries, figures, claims, grid.json,
     archive). `procs`: worker processes, the jobs dealt round-robin, one thread each (default 1). `budget_s`:
     the whole call's wall time; jobs stop cleanly `reserve_s` before it (the finish's time), and a worker
-    still running `0.8 reserve_s` before it is terminated. Returns the grid.json record."""
+    still running `0.8 reserve_s` before it is terminated. `progress`: on a terminal a bar over every job's
+    episodes, else a status line whenever every job passed another chunk (False: neither). Returns the grid.json
+    record."""
     from cohac_jax import grid_finish as F
+    from cohac_jax.progress import Progress, on_terminal
     from cohac_jax.results import atomic_write_json
 
     t0 = time.time()
@@ -320,6 +324,8 @@ def run_grid(
     gridlog = open(os.path.join(out, "grid.log"), "a")
     echo(f"grid: {len(jobs)} programs for {sum(len(j.members) for j in jobs)} preset agents, {n} processes")
     shown, last_archive = -1, time.time()
+    # on a terminal a bar; off it (a log) the status lines below
+    bar = Progress(sum(s.job.config.protocol.episodes for s in states), "grid", enabled=progress and on_terminal())
     try:
         while True:
             alive = [p for p, _ in workers if p.poll() is None]
@@ -334,7 +340,10 @@ def run_grid(
                     gridlog.write(f"{r.get('t', time.time()) - t0:8.1f} s {s.job.name} {r['event']} {what}\n")
             gridlog.flush()
             low = min(s.done_chunks for s in states)
-            if low > shown or any(s.status in ("error",) for s in changed):
+            if bar.mode == "bar":
+                done, parts, finish_t = _progress_bar(states, budget_s)
+                bar.update(done, parts, finish_t=finish_t, estimate=False)
+            elif progress and (low > shown or any(s.status in ("error",) for s in changed)):
                 shown = low
                 echo(_progress_line(states, t0, budget_s))
             if changed:
@@ -355,6 +364,7 @@ def run_grid(
                 last_archive = now
             time.sleep(poll_s)
     finally:
+        bar.close()
         for p, log in workers:
             if p.poll() is None:
                 p.kill()
@@ -393,12 +403,31 @@ def _progress_line(states: list[_JobState], t0: float, budget_s: float | None) -
         proj = f">= {proj} (no test phase measured yet)"
     bad = [s.job.name for s in states if s.status == "error"]
     return (
-        f"grid {now - t0:7.1f} s | every job past chunk {low.done_chunks}/{len(low.chunks)} "
+        f"grid {now - t0:7.1f} s | jobs done {sum(s.status == 'done' for s in states)}/{len(states)} | "
+        f"every job past chunk {low.done_chunks}/{len(low.chunks)} "
         f"(slowest {low.job.name}: {low.episodes_done}/{low.job.config.protocol.episodes} episodes) | "
         f"projected finish {proj}"
         + (f" (budget {budget_s:.0f} s)" if budget_s else "")
         + (f" | FAILED: {bad}" if bad else "")
     )
+
+
+def _progress_bar(states: list[_JobState], budget_s: float | None) -> tuple[int, list[str], float | None]:
+    """The grid bar's episodes done (all jobs), its facts and the projected finish (unix time; None while a job
+    has no measured chunk)."""
+    low = min(states, key=lambda s: (s.episodes_done / s.job.config.protocol.episodes, s.done_chunks))
+    ends = [s.finish_at() for s in states]
+    parts = [f"jobs done {sum(s.status == 'done' for s in states)}/{len(states)}"]
+    parts.append(f"slowest {low.job.name} {low.episodes_done}/{low.job.config.protocol.episodes}")
+    finish_t = None if any(e is None for e, _ in ends) else max(e for e, _ in ends)
+    if finish_t is None:
+        parts.append("projected finish: compiling")
+    elif not all(k for _, k in ends):
+        parts.append("no test phase measured yet")
+    parts += [f"budget {budget_s:.0f} s"] if budget_s else []
+    bad = [s.job.name for s in states if s.status == "error"]
+    parts += [f"FAILED: {bad}"] if bad else []
+    return sum(s.episodes_done for s in states), parts, finish_t
 
 
 def _record(spec: Spec, states: list[_JobState], t0: float, procs, budget_s, final: bool) -> dict:

@@ -484,8 +484,7 @@ def run(
     Returns {'state': final batched TrainState, 'tests'/'train'/'windows': DataFrames, 'summary': dict,
     'wall_s': float}. With `resume`, continues from the newest valid checkpoint in `out`.
     """
-    from tqdm.auto import tqdm
-
+    from cohac_jax import progress as P
     from cohac_jax.checkpoint import Checkpointer, fingerprint
     from cohac_jax.results import ResultsStore, summarize, test_rows, train_rows, window_rows
 
@@ -516,17 +515,18 @@ def run(
             store = ResultsStore.load(out)
             store.truncate(int(meta["chunk"]))
     done_eps = sum(c.n for c in chunks[:first] if c.kind == "train")
-    bar = tqdm(
-        total=cfg.protocol.episodes,
+    # what a user watches (`progress`): episodes done, the newest test success per mode, the detector's live modules
+    bar = P.Progress(
+        cfg.protocol.episodes,
+        f"{cfg.agent} {cfg.env.name}/{cfg.env.modes} x{cfg.runs}",
+        enabled=progress,
         initial=done_eps,
-        disable=not progress,
-        unit="ep",
-        desc=f"{cfg.agent} {cfg.env.name}/{cfg.env.modes} x{cfg.runs}",
+        status_path=None if out is None else os.path.join(out, P.STATUS_FILE),
     )
+    shown: dict[str, Any] = {}
     try:
         for k in range(first, len(chunks)):
             c = chunks[k]
-            t = time.time()
             state, m = run_chunk(agent, cfg, state, c, modes, sharding)
             if check_divergence:  # before anything of this chunk is written
                 check_finite(m, c, seeds)
@@ -535,11 +535,12 @@ def run(
             if c.kind == "train":
                 store.add("train", _with_setting(train_rows(m, seeds, c.start, k), cfg))
                 store.add("windows", _with_setting(window_rows(m, seeds, c.start, k), cfg))
-                bar.update(c.n)
-                bar.set_postfix(eps_s=f"{c.n / (time.time() - t):.1f}", train_succ=f"{m['success'].mean():.2f}")
+                shown.update(live=P.live_modules(state.tracker), train=float(m["success"].mean()))
+                bar.update(c.start + c.n, P.status_parts(**shown))
             else:
                 store.add("tests", _with_setting(test_rows(m, seeds, c.n, c.start, k), cfg))
-                bar.set_postfix(test_succ=f"{m['success'].mean():.2f}")
+                shown["test"] = P.test_success(m)
+                bar.update(c.start, P.status_parts(**shown), force=True)
             store.flush()
             if ckpt is not None and ((k + 1) % checkpoint_every == 0 or k == len(chunks) - 1):
                 # the resolved mode table rides along: a checkpoint alone tells which physics its agents met

@@ -425,9 +425,13 @@ def draw_ant(trace: EpisodeTrace, every: int = 5, max_frames: int | None = None,
 DRAW = {"pendulum": draw_pendulum, "ant_reacher": draw_ant}
 
 
-def save(trace: EpisodeTrace, out: str, every: int = 5, max_frames: int | None = None, fps: int = 20) -> list[str]:
+def save(
+    trace: EpisodeTrace, out: str, every: int = 5, max_frames: int | None = None, fps: int = 20, progress: bool = False
+) -> list[str]:
     """Write the episode as an animated GIF at `out` (and an MP4 beside it where ffmpeg is on PATH).
-    Returns the files written."""
+    `progress`: frames drawn of total (a bar on a terminal, plain lines elsewhere). Returns the files written."""
+    from cohac_jax.progress import Progress
+
     if trace.env not in DRAW:
         raise RenderError(f"drawing env {trace.env!r} is not supported (have {list(DRAW)})")
     import matplotlib.pyplot as plt
@@ -440,18 +444,20 @@ def save(trace: EpisodeTrace, out: str, every: int = 5, max_frames: int | None =
     written = []
     parent = os.path.dirname(os.path.abspath(out))
     os.makedirs(parent, exist_ok=True)
+    files = 2 if shutil.which("ffmpeg") else 1
+    bar = Progress(files * len(frames), f"render {os.path.basename(out)}", unit="frame", enabled=progress)
     try:
-        tmp = out + ".tmp.gif"  # atomic: a half-written GIF never sits at `out`
-        anim.save(tmp, writer=PillowWriter(fps=fps))
-        os.replace(tmp, out)
-        written.append(out)
-        if shutil.which("ffmpeg"):
-            mp4 = os.path.splitext(out)[0] + ".mp4"
-            tmp = mp4 + ".tmp.mp4"
-            anim.save(tmp, writer=FFMpegWriter(fps=fps))
-            os.replace(tmp, mp4)
-            written.append(mp4)
+        for k in range(files):
+            what = ["gif", "mp4"][k]
+            path = out if k == 0 else os.path.splitext(out)[0] + ".mp4"
+            tmp = f"{path}.tmp.{what}"  # atomic: a half-written file never sits at its path
+            writer = PillowWriter(fps=fps) if k == 0 else FFMpegWriter(fps=fps)
+            done = k * len(frames)
+            anim.save(tmp, writer=writer, progress_callback=lambda i, n, d=done, w=what: bar.update(d + i + 1, [w]))
+            os.replace(tmp, path)
+            written.append(path)
     finally:
+        bar.close()
         plt.close(fig)
     return written
 

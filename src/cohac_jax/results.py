@@ -6,6 +6,7 @@
     <dir>/windows.csv     one row per run x detector window: active module, true mode, loss, live modules
     <dir>/summary.json    final success per mode (mean, 95% t-interval, IQM + bootstrap), detector quality
     <dir>/checkpoints/    orbax checkpoints (see `checkpoint`)
+    <dir>/status.json     what the progress bar shows, rewritten after every chunk (`progress`)
 
 Every file is written atomically (a temporary file in the same directory, then `os.replace`), so a
 reader or a killed writer never sees a half-written table. Rows carry the chunk that produced them,

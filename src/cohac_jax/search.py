@@ -31,7 +31,6 @@ from __future__ import annotations
 import math
 import os
 import socket
-import sys
 import threading
 import time
 from collections.abc import Callable, Mapping
@@ -416,6 +415,7 @@ def _run_batch(
     heartbeat_s: float,
     progress: bool,
     out: str | None,
+    log: Callable[[str], None] = print,
 ) -> None:
     t0 = time.time()
     params = [{k: _native(space[k], t.params[k]) for k in space} for t in trials]
@@ -427,8 +427,8 @@ def _run_batch(
     hb.beat()
     try:
         with hb:
-            # the training bar only on a terminal: logs get the one line per batch
-            r = protocol.run(cfg, progress=progress and sys.stderr.isatty(), check_divergence=False)
+            # the batch's training bar (plain lines now and then in a log)
+            r = protocol.run(cfg, progress=progress, check_divergence=False)
             # NaN anywhere in a run's final state (e.g. the detector's lambda) fails its setting too
             bad_state = _bad_runs(r["state"], cfg.runs)
             del r["state"]  # the next batch allocates its own: don't hold two
@@ -436,7 +436,7 @@ def _run_batch(
         reason = f"{type(e).__name__}: {e}"[:500]
         for t in trials:
             _tell(study, t, None, {"fail_reason": reason, "seeds": list(base.seeds)})
-        _log(progress, f"trials {numbers}: FAIL ({reason}) [{time.time() - t0:.1f} s]")
+        log(f"trials {numbers}: FAIL ({reason}) [{time.time() - t0:.1f} s]")
         return
     except BaseException:  # interrupted (Ctrl-C, SystemExit): the trials go back to the queue at once
         for t in trials:
@@ -469,7 +469,16 @@ def _run_batch(
             attrs["fail_reason"] = f"non-finite {reason}" if not reason.startswith("objective") else reason
         _tell(study, t, None if reason else value, attrs)
         shown.append("FAIL" if reason else f"{value:.3f}")
-    _log(progress, f"trials {numbers}: {', '.join(shown)} [{wall:.1f} s]")
+    log(f"trials {numbers}: {', '.join(shown)} [{wall:.1f} s]")
+
+
+def _best(study: optuna.Study) -> str | None:
+    """'best 0.850 (trial 3)', None before a trial completed."""
+    try:
+        t = study.best_trial
+    except ValueError:
+        return None
+    return f"best {t.value:.3f} (trial {t.number})"
 
 
 def _native(dist: BaseDistribution, v: Any) -> int | float:
@@ -489,11 +498,6 @@ def _tell(study: optuna.Study, trial: optuna.Trial, value: float | None, attrs: 
             study.tell(trial, value, skip_if_finished=True)
     except optuna.exceptions.UpdateFinishedTrialError:
         pass  # another worker took it for stale and finished it: its result stands
-
-
-def _log(progress: bool, msg: str) -> None:
-    if progress:
-        print(msg, flush=True)
 
 
 def _ask(
@@ -555,8 +559,9 @@ def search(
     storage: None (in memory, not resumable), an Optuna RDB URL such as "sqlite:///search.db" or
         "postgresql://user:pw@host/db", or an optuna storage object. With a URL, give a `study_name`.
     direction: "maximize" or "minimize". sampler_seed: reproducible sampling (mixed with each trial number).
-    progress: print a line per batch (and the training bar). out: a folder for each batch's tables (one
-        results directory per batch, readable by `cohac_jax.load`).
+    progress: trials finished of `n_trials` with the best value so far (a bar on a terminal, around each batch's
+        training bar; elsewhere a line per batch and the training's plain lines); False: quiet.
+    out: a folder for each batch's tables (one results directory per batch, readable by `cohac_jax.load`).
     heartbeat_s / stale_after_s / max_requeues: how often a worker stamps its running trials, after how long
         without a stamp a trial counts as abandoned (then it is rerun), and how often before it fails instead.
 
@@ -582,6 +587,25 @@ def search(
         raise ConfigError("a stored study needs a study_name (workers and reruns find it by name)")
     study = open_study(storage, study_name, direction, sampler_seed)
     _claim_study(study, obj[0], base)
+    from cohac_jax.progress import Progress, on_terminal
+
+    # a bar of trials around each batch's training bar on a terminal; in a log, a line per batch
+    shown = progress and on_terminal()
+    bar = Progress(n_trials, f"search {study.study_name}", unit="trial", enabled=shown, initial=_finished(study)[0])
+    log = bar.echo if shown else (lambda msg: print(msg, flush=True)) if progress else (lambda msg: None)
+    try:
+        _search_loop(study, base, parsed, obj, n_trials, batch_size, sampler_seed, stale_after_s, max_requeues,
+                     heartbeat_s, progress, out, bar, log)  # fmt: skip
+    finally:
+        bar.close()
+    return study
+
+
+def _search_loop(
+    study, base, parsed, obj, n_trials, batch_size, sampler_seed, stale_after_s, max_requeues, heartbeat_s,
+    progress, out, bar, log,
+) -> None:  # fmt: skip
+    """Ask, train a batch, tell, until the study holds `n_trials` finished trials (see `search`)."""
     poll = min(5.0, heartbeat_s)
     while True:
         requeue_stale(study, stale_after_s, max_requeues)
@@ -597,12 +621,16 @@ def search(
             time.sleep(poll)
             continue
         # every batch padded to one size: one compiled program for the whole search (and its reruns)
-        _run_batch(study, trials, base, parsed, obj, min(batch_size, n_trials), heartbeat_s, progress, out)
+        _run_batch(study, trials, base, parsed, obj, min(batch_size, n_trials), heartbeat_s, progress, out, log)
+        done = _finished(study)[0]
+        best = _best(study)
+        bar.update(done, [best] if best else [])
+        if progress and bar.mode != "bar":
+            log(f"search: {done}/{n_trials} trials finished" + (f" | {best}" if best else ""))
         if out:
             from cohac_jax.results import atomic_write_text
 
             atomic_write_text(os.path.join(out, "trials.csv"), study.trials_dataframe().to_csv(index=False))
-    return study
 
 
 # ----------------------------------------------------------------------------------------------

@@ -236,6 +236,24 @@ class Progress:
             self._line(now)
         self._write_status(closed=False)
 
+    def note(self, parts: Sequence[str]) -> None:
+        """Facts before any work is done (e.g. 'compiling'): shown at once, and the first update still writes its
+        plain line."""
+        self.parts = list(parts)
+        if self.bar is not None:
+            self.bar.set_postfix_str(" | ".join(self.parts))
+        elif self.mode == "lines":
+            self._line(time.time())
+            self.last_line = 0.0
+        self._write_status(closed=False)
+
+    def freeze(self) -> None:
+        """Stop a bar's clock (its work ended) while it keeps its row among others."""
+        if self.bar is not None:
+            elapsed = self.bar.format_interval(self.bar.format_dict["elapsed"])
+            self.bar.bar_format = BAR_FORMAT.replace("{elapsed}", elapsed)
+            self.bar.refresh()
+
     def _shown(self, now: float) -> list[str]:
         return self.parts + timing_parts(self.per_s, self.unit, self.finish, now)
 
@@ -347,8 +365,10 @@ class Board:
         self.refresh()
         row = self.rows[label]
         row.ended = True
-        if row.bar is not None and row.bar.mode != "bar":  # a bar keeps its row (positions stay) until `close`
+        if row.bar is not None and row.bar.mode != "bar":
             row.bar.close()
+        elif row.bar is not None:  # a bar keeps its row (positions stay) until `close`
+            row.bar.freeze()
 
     def close(self) -> None:
         for row in self.rows.values():

@@ -524,6 +524,7 @@ def run(
         status_path=None if out is None else os.path.join(out, P.STATUS_FILE),
     )
     shown: dict[str, Any] = {}
+    bar.note(["compiling, then the first chunk"])
     try:
         for k in range(first, len(chunks)):
             c = chunks[k]

@@ -22,6 +22,7 @@ import glob
 import json
 import os
 import sys
+import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -30,6 +31,7 @@ from typing import Any, TextIO
 import numpy as np
 
 INTERVAL_S = 30.0  # seconds between plain lines in a log
+TICK_S = 1.0  # seconds between a bar's redraws without news
 BAR_FORMAT = "{desc}: {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} {unit} [{elapsed}{postfix}]"
 
 
@@ -193,6 +195,7 @@ class Progress:
         self.last_line = 0.0  # when a plain line was last written (0: never)
         self.line_done = -1  # the work done it showed
         self.bar = None
+        self.frozen = False
         if self.mode == "bar":
             from tqdm.auto import tqdm
 
@@ -207,7 +210,18 @@ class Progress:
                 position=position,
                 leave=leave,
             )
+            # tqdm redraws only on updates: tick, so its clock and the time left move during a long compile
+            self._stop = threading.Event()
+            threading.Thread(target=self._ticker, daemon=True, name=f"progress {desc}").start()
         self._write_status(closed=False)
+
+    def _ticker(self) -> None:
+        while not self._stop.wait(TICK_S):
+            bar = self.bar
+            if bar is None or self.frozen:
+                return
+            bar.set_postfix_str(" | ".join(self._shown(time.time())), refresh=False)
+            bar.refresh()
 
     def update(
         self,
@@ -250,6 +264,7 @@ class Progress:
     def freeze(self) -> None:
         """Stop a bar's clock (its work ended) while it keeps its row among others."""
         if self.bar is not None:
+            self.frozen = True
             elapsed = self.bar.format_interval(self.bar.format_dict["elapsed"])
             self.bar.bar_format = BAR_FORMAT.replace("{elapsed}", elapsed)
             self.bar.refresh()
@@ -279,6 +294,7 @@ class Progress:
 
     def close(self) -> None:
         if self.bar is not None:
+            self._stop.set()
             self.bar.close()
             self.bar = None
         elif self.mode == "lines" and self.line_done != self.done:

@@ -38,6 +38,8 @@ def test_rate_skips_the_compile_interval_and_projects_the_finish():
     assert r.per_s() == 2.0 and r.finish_t(50) == 30.0  # 20 episodes in the 10 s after the first chunk
     r.add(30, t=30.0)  # a test phase: time passes, no episode
     assert r.per_s() == 1.0 and r.finish_t(50) == 50.0
+    r.add(30, t=90.0, skip=True)  # the first test phase, with its compile: its time does not count
+    assert r.per_s() == 1.0 and r.finish_t(50) == 110.0
     now = time.time()
     parts = P.timing_parts(2.0, "ep", now + 105, now)
     assert parts == ["2.0 ep/s", f"finish {time.strftime('%H:%M:%S', time.localtime(now + 105))} (in 1m45s)"]

@@ -120,36 +120,34 @@ def timing_parts(rate: float | None, unit: str, finish_t: float | None, now: flo
 
 
 class Rate:
-    """Work per second and the projected finish, from (time, done) points: measured from the first point after the
-    start when there is a later one (the first interval pays the compile), else from the start."""
+    """Work per second and the projected finish, from (time, done) points. An interval that paid a compile (the
+    first one, and any marked `skip`) does not count towards the rate, unless nothing else was measured yet."""
 
     def __init__(self, done: int, t0: float | None = None):
         self.t0, self.done0 = time.time() if t0 is None else t0, done
-        self.first: tuple[float, int] | None = None
-        self.last: tuple[float, int] | None = None
+        self.last: tuple[float, int] = (self.t0, done)
+        self.counted_s, self.counted = 0.0, 0  # time and work of the intervals that count
 
-    def add(self, done: int, t: float | None = None) -> None:
-        """A point; one with no new work (after a test phase) moves the time on, lowering the rate."""
+    def add(self, done: int, t: float | None = None, skip: bool | None = None) -> None:
+        """A point; one with no new work (after a test phase) moves the time on, lowering the rate. `skip`: the
+        interval up to it paid a compile (None: only the first one did)."""
         t = time.time() if t is None else t
-        if done <= self.done0:
-            return
-        if self.first is None:
-            self.first = (t, done)
+        if skip is None:
+            skip = self.last[0] == self.t0
+        if not skip:
+            self.counted_s += t - self.last[0]
+            self.counted += done - self.last[1]
         self.last = (t, done)
 
     def per_s(self) -> float | None:
-        if self.last is None:
-            return None
-        after_first = self.first is not None and self.last[1] > self.first[1] and self.last[0] > self.first[0]
-        t, d = self.first if after_first else (self.t0, self.done0)
-        dt = self.last[0] - t
-        return (self.last[1] - d) / dt if dt > 0 else None
+        if self.counted > 0 and self.counted_s > 0:
+            return self.counted / self.counted_s
+        dt, dd = self.last[0] - self.t0, self.last[1] - self.done0
+        return dd / dt if dd > 0 and dt > 0 else None
 
     def finish_t(self, total: int) -> float | None:
         r = self.per_s()
-        if r is None or self.last is None:
-            return None
-        return self.last[0] + max(0, total - self.last[1]) / r
+        return None if r is None else self.last[0] + max(0, total - self.last[1]) / r
 
 
 # ----------------------------------------------------------------------------------------------
@@ -231,12 +229,14 @@ class Progress:
         rate: float | None = None,
         finish_t: float | None = None,
         estimate: bool = True,
+        compiled: bool = False,
     ) -> None:
         """Work done so far (absolute) and the facts to show; `rate` / `finish_t` replace the own estimate (a
         child's, read from its status file; `estimate=False`: only those). `force`: write a plain line now (e.g.
-        after a test phase)."""
+        after a test phase). `compiled`: the work since the last update paid a compile (not counted in the rate;
+        the first update's always is)."""
         now = time.time()
-        self.rate.add(done, now)
+        self.rate.add(done, now, skip=True if compiled else None)
         self.done, self.parts = done, list(parts)
         self.per_s = rate if rate is not None or not estimate else self.rate.per_s()
         self.finish = finish_t if finish_t is not None or not estimate else self.rate.finish_t(self.total)

@@ -540,8 +540,9 @@ def run(
                 bar.update(c.start + c.n, P.status_parts(**shown))
             else:
                 store.add("tests", _with_setting(test_rows(m, seeds, c.n, c.start, k), cfg))
+                compiled = "test" not in shown  # this session's first test phase paid its compile
                 shown["test"] = P.test_success(m)
-                bar.update(c.start, P.status_parts(**shown), force=True)
+                bar.update(c.start, P.status_parts(**shown), force=True, compiled=compiled)
             store.flush()
             if ckpt is not None and ((k + 1) % checkpoint_every == 0 or k == len(chunks) - 1):
                 # the resolved mode table rides along: a checkpoint alone tells which physics its agents met

@@ -52,7 +52,7 @@ def test_render_writes_a_gif_with_the_frames(trained, tmp_path):
     res = runner.invoke(app, ["render", trained, "--mode", "1", "--every", "15", "--out", gif])
     assert res.exit_code == 0, res.output
     assert f"wrote {gif}" in res.output
-    steps = int(res.output.split(": ")[1].split(" steps")[0])
+    steps = int(res.stdout.split(": ")[1].split(" steps")[0])  # stdout: the progress goes to stderr
     with Image.open(gif) as im:
         assert im.n_frames == len(render._frames(steps, 15, None))
         assert im.size[0] > 100 and im.size[1] > 100

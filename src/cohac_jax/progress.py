@@ -161,7 +161,10 @@ def _is_tty(f: TextIO) -> bool:
 
 
 def on_terminal(file: TextIO | None = None) -> bool:
-    """Whether a `Progress` on `file` (default stderr) draws a bar (else it writes plain lines)."""
+    """Whether a `Progress` on `file` (default stderr) draws a bar (else it writes plain lines): a terminal, or the
+    default stream in a Jupyter kernel (tqdm.auto draws its widget there)."""
+    if file is None and "ipykernel" in sys.modules:
+        return True
     return _is_tty(sys.stderr if file is None else file)
 
 
@@ -184,7 +187,7 @@ class Progress:
     ):
         self.total, self.desc, self.unit, self.done = total, desc, unit, initial
         self.file = sys.stderr if file is None else file
-        self.mode = "quiet" if not enabled else ("bar" if on_terminal(self.file) else "lines")
+        self.mode = "quiet" if not enabled else ("bar" if on_terminal(file) else "lines")
         self.interval_s, self.status_path = interval_s, status_path
         self.rate = Rate(initial)
         self.parts: list[str] = []

@@ -12,6 +12,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import threading
 from typing import Any
 
 import jax
@@ -23,6 +24,12 @@ PyTree = Any
 
 class CheckpointError(RuntimeError):
     pass
+
+
+# orbax's save of one CheckpointManager, started from two threads of a process within milliseconds (`cohac grid`
+# runs one job per thread), timed out waiting for its own barrier key ('awaitable_signals_contract_N/
+# step_directory_creation'; session 6): its signalling is per process, not per manager. Saves are serialised.
+_ORBAX = threading.RLock()
 
 
 def _pack(tree: PyTree) -> PyTree:
@@ -47,15 +54,16 @@ def fingerprint(config_dict: dict) -> str:
 class Checkpointer:
     def __init__(self, directory: str, keep: int = 2):
         self.directory = os.path.abspath(directory)
-        self.manager = ocp.CheckpointManager(
-            self.directory, options=ocp.CheckpointManagerOptions(max_to_keep=keep, create=True)
-        )
+        with _ORBAX:
+            self.manager = ocp.CheckpointManager(
+                self.directory, options=ocp.CheckpointManagerOptions(max_to_keep=keep, create=True)
+            )
 
     def save(self, step: int, state: PyTree, meta: dict) -> None:
-        self.manager.save(
-            step, args=ocp.args.Composite(state=ocp.args.StandardSave(_pack(state)), meta=ocp.args.JsonSave(meta))
-        )
-        self.manager.wait_until_finished()
+        args = ocp.args.Composite(state=ocp.args.StandardSave(_pack(state)), meta=ocp.args.JsonSave(meta))
+        with _ORBAX:
+            self.manager.save(step, args=args)
+            self.manager.wait_until_finished()
 
     def latest(self) -> int | None:
         return self.manager.latest_step()
@@ -80,4 +88,5 @@ class Checkpointer:
         return _unpack(state["state"], like), meta
 
     def close(self) -> None:
-        self.manager.close()
+        with _ORBAX:
+            self.manager.close()

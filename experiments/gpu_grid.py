@@ -52,6 +52,7 @@ def main() -> None:
     ap.add_argument("--ret", required=True, help="folder whose files come back from the device ($OUT)")
     ap.add_argument("--out", default="/tmp/grid", help="where the grid runs (its checkpoint-free results)")
     ap.add_argument("--presets", default=",".join(grid.PENDULUM_GRID))
+    ap.add_argument("--agents", default="", help="only these run labels of the presets (comma-separated)")
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--episodes", type=int, default=None, help="default: the presets' (3000)")
     ap.add_argument("--budget-s", type=float, default=520.0)
@@ -70,7 +71,7 @@ def main() -> None:
     a = ap.parse_args()
     mps = mps_start() if a.mps else None
     names = tuple(p + ("-smoke" if a.smoke else "") for p in a.presets.split(",") if p)
-    spec = grid.Spec(names, a.seeds, a.episodes, tuple(a.sets))
+    spec = grid.Spec(names, a.seeds, a.episodes, tuple(a.sets), tuple(x for x in a.agents.split(",") if x))
     os.makedirs(a.ret, exist_ok=True)
     archive = os.path.join(a.ret, "grid.tar.gz")
     t = time.time()

@@ -85,6 +85,35 @@ def test_costs_and_projection():
     assert grid.remaining_s(chunks, 3, {"train": 1.0, "test": None}) == (4.0, False)
 
 
+def test_progress_line_and_bar_tell_the_same_facts(tmp_path):
+    """Both views are built from one `_facts`: done / slowest / projection / failed / cut agree (the bar once
+    lacked the jobs cut at the budget)."""
+    jobs = grid.resolve(SPEC)
+    states = [grid._JobState(j, str(tmp_path)) for j in jobs]
+    for i, s in enumerate(states):
+        os.makedirs(s.dir, exist_ok=True)
+        recs = [{"event": "start", "t": 100.0}]
+        recs += [
+            {"event": "chunk", "k": k, "kind": c.kind, "n": c.n, "start": c.start, "t": 101.0 + k, "dur": 1.0}
+            for k, c in enumerate(s.chunks[: 1 + i])
+        ]
+        recs += [{"event": "done", "t": 110.0}] if i else []
+        with open(s.log, "w") as f:
+            f.write("".join(json.dumps(r) + "\n" for r in recs))
+        s.poll()
+    states[0].status = "cut"  # as run_grid marks a job it terminated at the budget
+    line = grid._progress_line(states, 100.0, 500.0)
+    done, parts, finish_t = grid._progress_bar(states, 500.0)
+    cut = f"cut at the budget: {[states[0].job.name]}"
+    assert cut in line and cut in parts
+    assert "jobs done 1/2" in line and "jobs done 1/2" in parts
+    slowest = f"slowest {states[0].job.name} {states[0].episodes_done}/4"
+    assert slowest in line and slowest in parts
+    assert "budget 500 s" in line and "budget 500 s" in parts
+    assert done == sum(s.episodes_done for s in states)
+    assert finish_t is not None and f"projected finish {finish_t - 100.0:.0f} s" in line.replace(">= ", "")
+
+
 def test_grid_dir_refuses_another_grid(tmp_path):
     jobs = grid.resolve(SPEC)
     grid._prepare(SPEC, jobs, str(tmp_path), resume=False)

@@ -38,7 +38,6 @@ from dataclasses import dataclass
 from typing import Any
 
 from cohac_jax.agents import canonical
-from cohac_jax.checkpoint import fingerprint
 from cohac_jax.config import ConfigError
 from cohac_jax.protocol import ExperimentConfig
 
@@ -79,6 +78,7 @@ class Spec:
 def resolve(spec: Spec) -> list[Job]:
     """The grid's jobs, in preset order; raises ConfigError naming the preset or option, before any compile."""
     from cohac_jax import presets
+    from cohac_jax.checkpoint import fingerprint  # imports orbax: only once a grid is resolved
 
     if not spec.presets:
         raise ConfigError("grid: name at least one preset (--preset)")
@@ -433,42 +433,72 @@ def _precompile_records(jobs: list[Job], out: str) -> dict:
     return recs
 
 
-def _progress_line(states: list[_JobState], t0: float, budget_s: float | None) -> str:
-    now = time.time()
-    low = min(states, key=lambda s: s.done_chunks)
+@dataclass(frozen=True)
+class _Facts:
+    """What the grid's progress line and bar both show, computed once."""
+
+    done: int  # jobs finished
+    jobs: int
+    low_chunks: int  # chunks every job has passed
+    chunks: int  # of the job with the fewest
+    slowest: str  # "name done/total" of the job furthest behind
+    finish_t: float | None  # projected finish (unix time); None while a job has no measured chunk
+    tested: bool  # every job has a measured test phase (else the projection is a lower bound)
+    failed: list[str]
+    cut: list[str]
+
+
+def _facts(states: list[_JobState]) -> _Facts:
+    low = min(states, key=lambda s: (s.episodes_done / s.job.config.protocol.episodes, s.done_chunks))
+    least = min(states, key=lambda s: s.done_chunks)
     ends = [s.finish_at() for s in states]
-    proj = "compiling" if any(e is None for e, _ in ends) else f"{max(e for e, _ in ends) - t0:.0f} s"
-    if not all(k for _, k in ends) and proj != "compiling":
-        proj = f">= {proj} (no test phase measured yet)"
-    bad = [s.job.name for s in states if s.status == "error"]
-    cut = [s.job.name for s in states if s.status == "cut"]
+    return _Facts(
+        done=sum(s.status == "done" for s in states),
+        jobs=len(states),
+        low_chunks=least.done_chunks,
+        chunks=len(least.chunks),
+        slowest=f"{low.job.name} {low.episodes_done}/{low.job.config.protocol.episodes}",
+        finish_t=None if any(e is None for e, _ in ends) else max(e for e, _ in ends),
+        tested=all(k for _, k in ends),
+        failed=[s.job.name for s in states if s.status == "error"],
+        cut=[s.job.name for s in states if s.status == "cut"],
+    )
+
+
+def _tail(f: _Facts, budget_s: float | None) -> list[str]:
     return (
-        f"grid {now - t0:7.1f} s | jobs done {sum(s.status == 'done' for s in states)}/{len(states)} | "
-        f"every job past chunk {low.done_chunks}/{len(low.chunks)} "
-        f"(slowest {low.job.name}: {low.episodes_done}/{low.job.config.protocol.episodes} episodes) | "
-        f"projected finish {proj}"
-        + (f" (budget {budget_s:.0f} s)" if budget_s else "")
-        + (f" | FAILED: {bad}" if bad else "")
-        + (f" | cut at the budget: {cut}" if cut else "")
+        ([f"budget {budget_s:.0f} s"] if budget_s else [])
+        + ([f"FAILED: {f.failed}"] if f.failed else [])
+        + ([f"cut at the budget: {f.cut}"] if f.cut else [])
+    )
+
+
+def _progress_line(states: list[_JobState], t0: float, budget_s: float | None) -> str:
+    f = _facts(states)
+    proj = "compiling" if f.finish_t is None else f"{f.finish_t - t0:.0f} s"
+    if f.finish_t is not None and not f.tested:
+        proj = f">= {proj} (no test phase measured yet)"
+    return " | ".join(
+        [
+            f"grid {time.time() - t0:7.1f} s",
+            f"jobs done {f.done}/{f.jobs}",
+            f"every job past chunk {f.low_chunks}/{f.chunks} (slowest {f.slowest} episodes)",
+            f"projected finish {proj}",
+        ]
+        + _tail(f, budget_s)
     )
 
 
 def _progress_bar(states: list[_JobState], budget_s: float | None) -> tuple[int, list[str], float | None]:
     """The grid bar's episodes done (all jobs), its facts and the projected finish (unix time; None while a job
     has no measured chunk)."""
-    low = min(states, key=lambda s: (s.episodes_done / s.job.config.protocol.episodes, s.done_chunks))
-    ends = [s.finish_at() for s in states]
-    parts = [f"jobs done {sum(s.status == 'done' for s in states)}/{len(states)}"]
-    parts.append(f"slowest {low.job.name} {low.episodes_done}/{low.job.config.protocol.episodes}")
-    finish_t = None if any(e is None for e, _ in ends) else max(e for e, _ in ends)
-    if finish_t is None:
+    f = _facts(states)
+    parts = [f"jobs done {f.done}/{f.jobs}", f"slowest {f.slowest}"]
+    if f.finish_t is None:
         parts.append("projected finish: compiling")
-    elif not all(k for _, k in ends):
+    elif not f.tested:
         parts.append("no test phase measured yet")
-    parts += [f"budget {budget_s:.0f} s"] if budget_s else []
-    bad = [s.job.name for s in states if s.status == "error"]
-    parts += [f"FAILED: {bad}"] if bad else []
-    return sum(s.episodes_done for s in states), parts, finish_t
+    return sum(s.episodes_done for s in states), parts + _tail(f, budget_s), f.finish_t
 
 
 def _record(spec: Spec, states: list[_JobState], t0: float, procs, budget_s, final: bool) -> dict:

@@ -1,5 +1,8 @@
 """`cohac render`: a trained smoke run's checkpoint -> one greedy episode, drawn as a GIF."""
 
+import re
+import subprocess
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -56,6 +59,14 @@ def test_render_writes_a_gif_with_the_frames(trained, tmp_path):
     with Image.open(gif) as im:
         assert im.n_frames == len(render._frames(steps, 15, None))
         assert im.size[0] > 100 and im.size[1] > 100
+    ffmpeg = render.ffmpeg_exe()  # on PATH, or the binary of imageio-ffmpeg (the dev extra)
+    if ffmpeg:  # the MP4 beside the GIF: every frame, decoded back by ffmpeg
+        mp4 = str(tmp_path / "ep.mp4")
+        assert f"wrote {mp4}" in res.output
+        probe = subprocess.run([ffmpeg, "-i", mp4, "-map", "0:v:0", "-f", "null", "-"], capture_output=True, text=True)
+        assert probe.returncode == 0, probe.stderr[-500:]
+        decoded = int(re.findall(r"frame=\s*(\d+)", probe.stderr)[-1])
+        assert decoded == len(render._frames(steps, 15, None))
     png = render.save_frame(render.rollout(render.load_run(trained), mode=1), str(tmp_path / "f.png"), step=10)
     with Image.open(png) as im:
         assert len(set(np.asarray(im.convert("L")).ravel().tolist())) > 10  # something is drawn

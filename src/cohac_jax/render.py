@@ -8,7 +8,8 @@ Stages, top to bottom:
                every level's current goal, the true mode and the module the moduled level acted with.
   `draw_pendulum`  a recorded pendulum episode -> matplotlib frames (pole, goal region, ghost subgoals).
   `draw_ant`   a recorded ant episode -> MuJoCo offscreen frames (EGL or OSMesa) with goal markers.
-  `save`       either -> an animated GIF (and an MP4 where ffmpeg is present); `save_frame` one PNG.
+  `save`       either -> an animated GIF (and an MP4 where ffmpeg is present, on PATH or from the
+               `imageio-ffmpeg` package); `save_frame` one PNG.
 """
 
 from __future__ import annotations
@@ -425,10 +426,26 @@ def draw_ant(trace: EpisodeTrace, every: int = 5, max_frames: int | None = None,
 DRAW = {"pendulum": draw_pendulum, "ant_reacher": draw_ant}
 
 
+def ffmpeg_exe() -> str | None:
+    """The ffmpeg that writes MP4s: the one on PATH, else the binary the `imageio-ffmpeg` package ships (the `dev`
+    extra installs it, so the MP4 path is tested on a machine without ffmpeg); None when neither is there."""
+    found = shutil.which("ffmpeg")
+    if found:
+        return found
+    try:
+        import imageio_ffmpeg
+    except ImportError:
+        return None
+    try:
+        return imageio_ffmpeg.get_ffmpeg_exe()
+    except RuntimeError:  # the package is there but its binary is not (an unsupported platform)
+        return None
+
+
 def save(
     trace: EpisodeTrace, out: str, every: int = 5, max_frames: int | None = None, fps: int = 20, progress: bool = False
 ) -> list[str]:
-    """Write the episode as an animated GIF at `out` (and an MP4 beside it where ffmpeg is on PATH).
+    """Write the episode as an animated GIF at `out` (and an MP4 beside it where `ffmpeg_exe` finds an ffmpeg).
     `progress`: frames drawn of total (a bar on a terminal, plain lines elsewhere). Returns the files written."""
     from cohac_jax.progress import Progress
 
@@ -444,7 +461,8 @@ def save(
     written = []
     parent = os.path.dirname(os.path.abspath(out))
     os.makedirs(parent, exist_ok=True)
-    files = 2 if shutil.which("ffmpeg") else 1
+    ffmpeg = ffmpeg_exe()
+    files = 2 if ffmpeg else 1
     bar = Progress(files * len(frames), f"render {os.path.basename(out)}", unit="frame", enabled=progress)
     try:
         for k in range(files):
@@ -453,7 +471,9 @@ def save(
             tmp = f"{path}.tmp.{what}"  # atomic: a half-written file never sits at its path
             writer = PillowWriter(fps=fps) if k == 0 else FFMpegWriter(fps=fps)
             done = k * len(frames)
-            anim.save(tmp, writer=writer, progress_callback=lambda i, n, d=done, w=what: bar.update(d + i + 1, [w]))
+            # matplotlib's writer runs the ffmpeg that rcParams names: the one found, for this save only
+            with plt.rc_context({"animation.ffmpeg_path": ffmpeg} if k == 1 else {}):
+                anim.save(tmp, writer=writer, progress_callback=lambda i, n, d=done, w=what: bar.update(d + i + 1, [w]))
             os.replace(tmp, path)
             written.append(path)
     finally:

@@ -569,7 +569,7 @@ def run(
     resume: Annotated[bool, typer.Option(help="continue an interrupted run in --out")] = False,
     smoke: Annotated[bool, typer.Option(help="the preset's tiny variant (seconds; checks the pipeline only)")] = False,
     jobs: Annotated[
-        int | None, typer.Option(min=1, help="agents trained at once, each in its own process (default: CPU cores)")
+        int | None, typer.Option(min=1, help="agents trained at once, each in its own process (default: all)")
     ] = None,
     progress: Progress = True,
 ) -> None:
@@ -587,7 +587,9 @@ def run(
         import time
 
         out = os.path.join("runs", time.strftime("main-%Y%m%d-%H%M%S"))  # never overwrites an earlier run
-    jobs = min(len(runs), jobs or os.cpu_count() or 1)
+    # all agents at once by default, even past the cores: the agents' costs differ (hac about half of cohac's), so
+    # with one process per core the last agent would start late and run alone on a half-idle CPU (docs/design.md)
+    jobs = min(len(runs), jobs or len(runs))
     if jobs == 1:
         _train_preset(p, runs, out, resume, progress, 1)
     else:

@@ -1,5 +1,6 @@
 import gc
 import os
+import resource
 
 import pytest
 
@@ -96,8 +97,37 @@ SLOW_TEST_S = 60.0
 _TEST_S: dict[str, float] = {}  # test -> setup + call + teardown seconds (under xdist: the controller's view)
 
 
+_MODULE_CPU_S: dict[str, float] = {}  # test module -> CPU seconds of its tests (this process and its children)
+
+
+def _cpu_s() -> float:
+    """CPU seconds used so far by this process and its waited-for children (subprocess tests pay JAX import and
+    compiles in a child): on the shared machine a fairer cost than wall time."""
+    own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    """Attach each phase's CPU seconds (since the previous phase of this process) to its report; under xdist the
+    report travels to the controller with them. A module-scoped fixture counts where pytest builds or ends it."""
+    outcome = yield
+    now = _cpu_s()
+    outcome.get_result().user_properties.append(("cpu_s", now - getattr(item.session, "_cpu_mark", now)))
+    item.session._cpu_mark = now
+
+
+def pytest_runtest_setup(item):
+    # the time between tests (collection, the previous module's teardown hooks) is no test's
+    if not hasattr(item.session, "_cpu_mark"):
+        item.session._cpu_mark = _cpu_s()
+
+
 def pytest_runtest_logreport(report):
     _TEST_S[report.nodeid] = _TEST_S.get(report.nodeid, 0.0) + report.duration
+    module = report.nodeid.split("::")[0]
+    cpu = sum(v for k, v in report.user_properties if k == "cpu_s")
+    _MODULE_CPU_S[module] = _MODULE_CPU_S.get(module, 0.0) + cpu
 
 
 def pytest_terminal_summary(terminalreporter):
@@ -106,6 +136,12 @@ def pytest_terminal_summary(terminalreporter):
         terminalreporter.write_line(
             f"test time: {sum(_TEST_S.values()):.0f} s over {len(_TEST_S)} tests (summed over workers); "
             f"{len(slow)} above the {SLOW_TEST_S:.0f} s budget a test" + "".join(f"\n  {s:6.1f} s {n}" for s, n in slow)
+        )
+    if _MODULE_CPU_S:
+        rows = sorted(_MODULE_CPU_S.items(), key=lambda kv: -kv[1])
+        terminalreporter.write_line(
+            f"test CPU: {sum(_MODULE_CPU_S.values()):.0f} s over {len(rows)} modules"
+            + "".join(f"\n  {s:7.1f} s {m}" for m, s in rows)
         )
     if _PEAK_MAPS:
         name, n = max(_PEAK_MAPS.items(), key=lambda kv: kv[1])

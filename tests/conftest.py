@@ -97,37 +97,57 @@ SLOW_TEST_S = 60.0
 _TEST_S: dict[str, float] = {}  # test -> setup + call + teardown seconds (under xdist: the controller's view)
 
 
-_MODULE_CPU_S: dict[str, float] = {}  # test module -> CPU seconds of its tests (this process and its children)
+# Per test module: CPU seconds of its tests (this process and its waited-for children: subprocess tests pay JAX
+# import and compiles in a child), and of this process's XLA compiles their wall seconds, count and disk-cache hits.
+# On the shared machine CPU seconds are a fairer cost than wall time.
+_COSTS = ("cpu_s", "compile_s", "compiles", "cache_hits")
+_MODULE_COST: dict[str, dict[str, float]] = {}
+_COUNTED = dict.fromkeys(_COSTS[1:], 0.0)  # this process's compiles so far
 
 
-def _cpu_s() -> float:
-    """CPU seconds used so far by this process and its waited-for children (subprocess tests pay JAX import and
-    compiles in a child): on the shared machine a fairer cost than wall time."""
+def _on_duration(event: str, seconds: float, **_) -> None:
+    if event == "/jax/core/compile/backend_compile_duration":  # a compile, or its load from the disk cache
+        _COUNTED["compile_s"] += seconds
+        _COUNTED["compiles"] += 1
+
+
+def _on_event(event: str, **_) -> None:
+    if event == "/jax/compilation_cache/cache_hits":
+        _COUNTED["cache_hits"] += 1
+
+
+jax.monitoring.register_event_duration_secs_listener(_on_duration)
+jax.monitoring.register_event_listener(_on_event)
+
+
+def _costs_now() -> dict[str, float]:
     own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
-    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+    return {"cpu_s": own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime, **_COUNTED}
 
 
 @pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_makereport(item, call):
-    """Attach each phase's CPU seconds (since the previous phase of this process) to its report; under xdist the
-    report travels to the controller with them. A module-scoped fixture counts where pytest builds or ends it."""
+    """Attach each phase's costs (since the previous phase of this process) to its report; under xdist the report
+    travels to the controller with them. A module-scoped fixture counts where pytest builds or ends it."""
     outcome = yield
-    now = _cpu_s()
-    outcome.get_result().user_properties.append(("cpu_s", now - getattr(item.session, "_cpu_mark", now)))
-    item.session._cpu_mark = now
+    now = _costs_now()
+    mark = getattr(item.session, "_cost_mark", now)
+    outcome.get_result().user_properties.extend((k, now[k] - mark[k]) for k in _COSTS)
+    item.session._cost_mark = now
 
 
 def pytest_runtest_setup(item):
-    # the time between tests (collection, the previous module's teardown hooks) is no test's
-    if not hasattr(item.session, "_cpu_mark"):
-        item.session._cpu_mark = _cpu_s()
+    # the time before the first test (imports, collection) is no test's
+    if not hasattr(item.session, "_cost_mark"):
+        item.session._cost_mark = _costs_now()
 
 
 def pytest_runtest_logreport(report):
     _TEST_S[report.nodeid] = _TEST_S.get(report.nodeid, 0.0) + report.duration
-    module = report.nodeid.split("::")[0]
-    cpu = sum(v for k, v in report.user_properties if k == "cpu_s")
-    _MODULE_CPU_S[module] = _MODULE_CPU_S.get(module, 0.0) + cpu
+    row = _MODULE_COST.setdefault(report.nodeid.split("::")[0], dict.fromkeys(_COSTS, 0.0))
+    for k, v in report.user_properties:
+        if k in row:
+            row[k] += v
 
 
 def pytest_terminal_summary(terminalreporter):
@@ -137,11 +157,15 @@ def pytest_terminal_summary(terminalreporter):
             f"test time: {sum(_TEST_S.values()):.0f} s over {len(_TEST_S)} tests (summed over workers); "
             f"{len(slow)} above the {SLOW_TEST_S:.0f} s budget a test" + "".join(f"\n  {s:6.1f} s {n}" for s, n in slow)
         )
-    if _MODULE_CPU_S:
-        rows = sorted(_MODULE_CPU_S.items(), key=lambda kv: -kv[1])
+    if _MODULE_COST:
+        rows = sorted(_MODULE_COST.items(), key=lambda kv: -kv[1]["cpu_s"])
+        total = {k: sum(r[k] for _, r in rows) for k in _COSTS}
         terminalreporter.write_line(
-            f"test CPU: {sum(_MODULE_CPU_S.values()):.0f} s over {len(rows)} modules"
-            + "".join(f"\n  {s:7.1f} s {m}" for m, s in rows)
+            "test CPU s | this process's compiles: wall s, count, disk-cache hits | module"
+            + "".join(
+                f"\n  {r['cpu_s']:7.1f} | {r['compile_s']:7.1f} {r['compiles']:5.0f} {r['cache_hits']:5.0f} | {m}"
+                for m, r in [*rows, ("all", total)]
+            )
         )
     if _PEAK_MAPS:
         name, n = max(_PEAK_MAPS.items(), key=lambda kv: kv[1])

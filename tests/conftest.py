@@ -1,4 +1,5 @@
 import gc
+import json
 import os
 import resource
 
@@ -72,23 +73,52 @@ def _default_xla_optimisation_for_bit_exact_modules(request):
         jax.config.update("jax_disable_most_optimizations", previous)
 
 
-def _defines_shared_fixture(module) -> bool:
-    for obj in vars(module).values():
-        marker = getattr(obj, "_fixture_function_marker", None) or getattr(obj, "_pytestfixturefunction", None)
-        if marker is not None and marker.scope != "function":
-            return True
-    return False
+# CPU seconds per test module in a whole-suite run (the controller's summary below, written to this file by
+# `COHAC_TEST_COSTS_OUT=tests/data/module_cpu_s.json make test`): the order in which the workers take the modules.
+COSTS_PATH = os.path.join(os.path.dirname(__file__), "data", "module_cpu_s.json")
 
 
+def _module_costs() -> dict[str, float]:
+    try:
+        with open(COSTS_PATH) as f:
+            return {os.path.basename(k): v["cpu_s"] for k, v in json.load(f).items() if k.startswith("tests/")}
+    except (OSError, ValueError, KeyError, TypeError):
+        return {}
+
+
+def pytest_configure(config):
+    # xdist's default reorders work units by their number of tests; the order set below is by cost instead
+    if hasattr(config.option, "loadscopereorder"):
+        config.option.loadscopereorder = False
+
+
+@pytest.hookimpl(trylast=True)  # after pytest's own reordering by fixture scope, which keeps modules together
 def pytest_collection_modifyitems(config, items):
-    """Under pytest-xdist (`--dist loadgroup`), every test of a module that defines a module- or wider-scoped
-    fixture (a trained run its tests share, some taken by name at run time) runs on one worker, which builds the
-    fixture once; the other tests go to whichever worker is free."""
-    shared: dict[str, bool] = {}
+    """Under pytest-xdist (`--dist loadgroup`), every test of a module runs on one worker (an xdist group per
+    module): its tests share compiled programs (the same shapes, often on purpose) and module-scoped fixtures (a
+    trained run), which a worker builds once; the bit-exact modules' tests, one program each, are spread. The
+    work goes out costliest first (the last measured whole run's CPU seconds per module; a module missing from
+    it counts as the costliest), so that no long module starts last while the other worker has nothing to do."""
+    costs = _module_costs()
+    default = max(costs.values(), default=0.0)
+    module_of = {id(item): getattr(getattr(item, "module", None), "__name__", "") for item in items}
+    n_tests: dict[str, int] = {}
     for item in items:
-        module = getattr(item, "module", None)
-        if module is not None and shared.setdefault(module.__name__, _defines_shared_fixture(module)):
-            item.add_marker(pytest.mark.xdist_group(module.__name__))
+        n_tests[module_of[id(item)]] = n_tests.get(module_of[id(item)], 0) + 1
+    units: dict[str, list] = {}
+    unit_cost: dict[str, float] = {}
+    for item in items:
+        name = module_of[id(item)]
+        cost = costs.get(f"{name}.py", default)
+        if name and name not in BIT_EXACT_MODULES:
+            unit = name
+            item.add_marker(pytest.mark.xdist_group(name))
+        else:
+            unit, cost = item.nodeid, cost / n_tests[name]
+        units.setdefault(unit, []).append(item)
+        unit_cost[unit] = cost
+    order = sorted(units, key=lambda u: -unit_cost[u])  # stable: collection order among equals
+    items[:] = [item for unit in order for item in units[unit]]
 
 
 # The suite must end under 15 minutes on the 2-core CI machine; a test (its share of a module's fixture included)
@@ -167,6 +197,13 @@ def pytest_terminal_summary(terminalreporter):
                 for m, r in [*rows, ("all", total)]
             )
         )
+        if os.environ.get("COHAC_TEST_COSTS_OUT"):
+            path = os.environ["COHAC_TEST_COSTS_OUT"]
+            with open(path + ".tmp", "w") as f:
+                json.dump(
+                    {m: {k: round(v, 1) for k, v in r.items()} for m, r in sorted(_MODULE_COST.items())}, f, indent=1
+                )
+            os.replace(path + ".tmp", path)
     if _PEAK_MAPS:
         name, n = max(_PEAK_MAPS.items(), key=lambda kv: kv[1])
         terminalreporter.write_line(

@@ -8,60 +8,57 @@ import os
 import subprocess
 import sys
 
+import jax
 import numpy as np
 import pandas as pd
 import pytest
+from test_protocol import tiny
 
 from cohac_jax import protocol
 from cohac_jax.config import ConfigError
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
+# test_protocol's tiny cohac (2 runs), whose programs the suite compiles anyway: the one-device run happens here,
+# in the test's process (its XLA flags, one device, are no part of what a program computes), the sharded one in
+# a process with 4 forced host devices, where the 2 runs go to a mesh of the largest device count dividing them
 SCRIPT = r"""
 import json, sys
 import jax
+sys.path.insert(0, sys.argv[2])
+from test_protocol import tiny
 from cohac_jax import protocol
-from cohac_jax.config import EnvConfig, HacConfig
-from cohac_jax.detector import DetectorConfig
-from cohac_jax.protocol import ExperimentConfig, ProtocolConfig
 
 assert len(jax.local_devices()) == 4, jax.local_devices()
-cfg = ExperimentConfig(
-    agent="cohac",
-    env=EnvConfig(modes="torque_sign", max_actions=40, switch_every=3),
-    hac=HacConfig(levels=2, horizon=7, hidden=(16,), batch_size=32, updates_per_episode=2, buffer_episodes=3),
-    detector=DetectorConfig(max_modules=2, known_modes=2, window=15, batch_size=10, warmup_windows=1),
-    protocol=ProtocolConfig(episodes=6, test_every=3, test_episodes_per_mode=2, chunk_episodes=3),
-    seeds=(0, 1, 2, 3),
-)
-out = {}
-for devices in (4, 1):
-    r = protocol.run(cfg, out=f"{sys.argv[1]}/d{devices}", progress=False, devices=devices)
-    leaf = r["state"].agent.levels[0].actor
-    sh = jax.tree_util.tree_leaves(leaf)[0].sharding
-    out[devices] = {"summary_devices": r["summary"]["devices"], "n_shards": len(sh.device_set)}
-print(json.dumps(out))
+r = protocol.run(tiny(chunk=5), out=f"{sys.argv[1]}/sharded", progress=False, devices=4)
+sh = jax.tree_util.tree_leaves(r["state"].agent.levels[0].actor)[0].sharding
+print(json.dumps({"summary_devices": r["summary"]["devices"], "n_shards": len(sh.device_set)}))
 """
 
 
 def test_sharded_runs_equal_single_device(tmp_path):
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4", "JAX_PLATFORMS": "cpu"}
     p = subprocess.run(
-        [sys.executable, "-c", SCRIPT, str(tmp_path)], env=env, cwd=ROOT, capture_output=True, text=True, timeout=600
+        [sys.executable, "-c", SCRIPT, str(tmp_path), os.path.join(ROOT, "tests")],
+        env=env,
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=600,
     )
     assert p.returncode == 0, p.stderr[-3000:]
-    info = json.loads(p.stdout.strip().splitlines()[-1])
-    # the state really lives on 4 / 2 / 1 devices
-    assert info["4"] == {"summary_devices": 4, "n_shards": 4}
-    assert info["1"] == {"summary_devices": 1, "n_shards": 1}
+    # the state really lives on 2 devices there, on 1 here
+    assert json.loads(p.stdout.strip().splitlines()[-1]) == {"summary_devices": 2, "n_shards": 2}
+    one = protocol.run(tiny(chunk=5), out=str(tmp_path / "one"), progress=False)
+    assert one["summary"]["devices"] == 1
+    assert len(jax.tree_util.tree_leaves(one["state"].agent.levels[0].actor)[0].sharding.device_set) == 1
     for table in ("train", "tests", "windows"):
-        base = pd.read_csv(tmp_path / "d1" / f"{table}.csv")
+        base = pd.read_csv(tmp_path / "one" / f"{table}.csv")
         assert len(base)
-        for d in (4,):
-            other = pd.read_csv(tmp_path / f"d{d}" / f"{table}.csv")
-            assert list(other.columns) == list(base.columns)
-            num = base.select_dtypes("number").columns
-            np.testing.assert_allclose(other[num].to_numpy(float), base[num].to_numpy(float), rtol=1e-4, atol=1e-5)
+        other = pd.read_csv(tmp_path / "sharded" / f"{table}.csv")
+        assert list(other.columns) == list(base.columns)
+        num = base.select_dtypes("number").columns
+        np.testing.assert_allclose(other[num].to_numpy(float), base[num].to_numpy(float), rtol=1e-4, atol=1e-5)
 
 
 def test_runs_sharding_choices():

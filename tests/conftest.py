@@ -132,6 +132,7 @@ _TEST_S: dict[str, float] = {}  # test -> setup + call + teardown seconds (under
 # On the shared machine CPU seconds are a fairer cost than wall time.
 _COSTS = ("cpu_s", "compile_s", "compiles", "cache_hits")
 _MODULE_COST: dict[str, dict[str, float]] = {}
+_TEST_CPU_S: dict[str, float] = {}
 _COUNTED = dict.fromkeys(_COSTS[1:], 0.0)  # this process's compiles so far
 
 
@@ -174,6 +175,9 @@ def pytest_runtest_setup(item):
 
 def pytest_runtest_logreport(report):
     _TEST_S[report.nodeid] = _TEST_S.get(report.nodeid, 0.0) + report.duration
+    _TEST_CPU_S[report.nodeid] = _TEST_CPU_S.get(report.nodeid, 0.0) + sum(
+        v for k, v in report.user_properties if k == "cpu_s"
+    )
     row = _MODULE_COST.setdefault(report.nodeid.split("::")[0], dict.fromkeys(_COSTS, 0.0))
     for k, v in report.user_properties:
         if k in row:
@@ -197,6 +201,8 @@ def pytest_terminal_summary(terminalreporter):
                 for m, r in [*rows, ("all", total)]
             )
         )
+        top = sorted(((c, n) for n, c in _TEST_CPU_S.items()), reverse=True)[:15]
+        terminalreporter.write_line("costliest tests (CPU s):" + "".join(f"\n  {c:7.1f} {n}" for c, n in top))
         if os.environ.get("COHAC_TEST_COSTS_OUT"):
             path = os.environ["COHAC_TEST_COSTS_OUT"]
             with open(path + ".tmp", "w") as f:

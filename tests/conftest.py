@@ -1,5 +1,7 @@
 import gc
+import json
 import os
+import resource
 
 import pytest
 
@@ -71,23 +73,52 @@ def _default_xla_optimisation_for_bit_exact_modules(request):
         jax.config.update("jax_disable_most_optimizations", previous)
 
 
-def _defines_shared_fixture(module) -> bool:
-    for obj in vars(module).values():
-        marker = getattr(obj, "_fixture_function_marker", None) or getattr(obj, "_pytestfixturefunction", None)
-        if marker is not None and marker.scope != "function":
-            return True
-    return False
+# CPU seconds per test module in a whole-suite run (the controller's summary below, written to this file by
+# `COHAC_TEST_COSTS_OUT=tests/data/module_cpu_s.json make test`): the order in which the workers take the modules.
+COSTS_PATH = os.path.join(os.path.dirname(__file__), "data", "module_cpu_s.json")
 
 
+def _module_costs() -> dict[str, float]:
+    try:
+        with open(COSTS_PATH) as f:
+            return {os.path.basename(k): v["cpu_s"] for k, v in json.load(f).items() if k.startswith("tests/")}
+    except (OSError, ValueError, KeyError, TypeError):
+        return {}
+
+
+def pytest_configure(config):
+    # xdist's default reorders work units by their number of tests; the order set below is by cost instead
+    if hasattr(config.option, "loadscopereorder"):
+        config.option.loadscopereorder = False
+
+
+@pytest.hookimpl(trylast=True)  # after pytest's own reordering by fixture scope, which keeps modules together
 def pytest_collection_modifyitems(config, items):
-    """Under pytest-xdist (`--dist loadgroup`), every test of a module that defines a module- or wider-scoped
-    fixture (a trained run its tests share, some taken by name at run time) runs on one worker, which builds the
-    fixture once; the other tests go to whichever worker is free."""
-    shared: dict[str, bool] = {}
+    """Under pytest-xdist (`--dist loadgroup`), every test of a module runs on one worker (an xdist group per
+    module): its tests share compiled programs (the same shapes, often on purpose) and module-scoped fixtures (a
+    trained run), which a worker builds once; the bit-exact modules' tests, one program each, are spread. The
+    work goes out costliest first (the last measured whole run's CPU seconds per module; a module missing from
+    it counts as the costliest), so that no long module starts last while the other worker has nothing to do."""
+    costs = _module_costs()
+    default = max(costs.values(), default=0.0)
+    module_of = {id(item): getattr(getattr(item, "module", None), "__name__", "") for item in items}
+    n_tests: dict[str, int] = {}
     for item in items:
-        module = getattr(item, "module", None)
-        if module is not None and shared.setdefault(module.__name__, _defines_shared_fixture(module)):
-            item.add_marker(pytest.mark.xdist_group(module.__name__))
+        n_tests[module_of[id(item)]] = n_tests.get(module_of[id(item)], 0) + 1
+    units: dict[str, list] = {}
+    unit_cost: dict[str, float] = {}
+    for item in items:
+        name = module_of[id(item)]
+        cost = costs.get(f"{name}.py", default)
+        if name and name not in BIT_EXACT_MODULES:
+            unit = name
+            item.add_marker(pytest.mark.xdist_group(name))
+        else:
+            unit, cost = item.nodeid, cost / n_tests[name]
+        units.setdefault(unit, []).append(item)
+        unit_cost[unit] = cost
+    order = sorted(units, key=lambda u: -unit_cost[u])  # stable: collection order among equals
+    items[:] = [item for unit in order for item in units[unit]]
 
 
 # The suite must end under 15 minutes on the 2-core CI machine; a test (its share of a module's fixture included)
@@ -96,8 +127,61 @@ SLOW_TEST_S = 60.0
 _TEST_S: dict[str, float] = {}  # test -> setup + call + teardown seconds (under xdist: the controller's view)
 
 
+# Per test module: CPU seconds of its tests (this process and its waited-for children: subprocess tests pay JAX
+# import and compiles in a child), and of this process's XLA compiles their wall seconds, count and disk-cache hits.
+# On the shared machine CPU seconds are a fairer cost than wall time.
+_COSTS = ("cpu_s", "compile_s", "compiles", "cache_hits")
+_MODULE_COST: dict[str, dict[str, float]] = {}
+_TEST_CPU_S: dict[str, float] = {}
+_COUNTED = dict.fromkeys(_COSTS[1:], 0.0)  # this process's compiles so far
+
+
+def _on_duration(event: str, seconds: float, **_) -> None:
+    if event == "/jax/core/compile/backend_compile_duration":  # a compile, or its load from the disk cache
+        _COUNTED["compile_s"] += seconds
+        _COUNTED["compiles"] += 1
+
+
+def _on_event(event: str, **_) -> None:
+    if event == "/jax/compilation_cache/cache_hits":
+        _COUNTED["cache_hits"] += 1
+
+
+jax.monitoring.register_event_duration_secs_listener(_on_duration)
+jax.monitoring.register_event_listener(_on_event)
+
+
+def _costs_now() -> dict[str, float]:
+    own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return {"cpu_s": own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime, **_COUNTED}
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    """Attach each phase's costs (since the previous phase of this process) to its report; under xdist the report
+    travels to the controller with them. A module-scoped fixture counts where pytest builds or ends it."""
+    outcome = yield
+    now = _costs_now()
+    mark = getattr(item.session, "_cost_mark", now)
+    outcome.get_result().user_properties.extend((k, now[k] - mark[k]) for k in _COSTS)
+    item.session._cost_mark = now
+
+
+def pytest_runtest_setup(item):
+    # the time before the first test (imports, collection) is no test's
+    if not hasattr(item.session, "_cost_mark"):
+        item.session._cost_mark = _costs_now()
+
+
 def pytest_runtest_logreport(report):
     _TEST_S[report.nodeid] = _TEST_S.get(report.nodeid, 0.0) + report.duration
+    _TEST_CPU_S[report.nodeid] = _TEST_CPU_S.get(report.nodeid, 0.0) + sum(
+        v for k, v in report.user_properties if k == "cpu_s"
+    )
+    row = _MODULE_COST.setdefault(report.nodeid.split("::")[0], dict.fromkeys(_COSTS, 0.0))
+    for k, v in report.user_properties:
+        if k in row:
+            row[k] += v
 
 
 def pytest_terminal_summary(terminalreporter):
@@ -107,6 +191,25 @@ def pytest_terminal_summary(terminalreporter):
             f"test time: {sum(_TEST_S.values()):.0f} s over {len(_TEST_S)} tests (summed over workers); "
             f"{len(slow)} above the {SLOW_TEST_S:.0f} s budget a test" + "".join(f"\n  {s:6.1f} s {n}" for s, n in slow)
         )
+    if _MODULE_COST:
+        rows = sorted(_MODULE_COST.items(), key=lambda kv: -kv[1]["cpu_s"])
+        total = {k: sum(r[k] for _, r in rows) for k in _COSTS}
+        terminalreporter.write_line(
+            "test CPU s | this process's compiles: wall s, count, disk-cache hits | module"
+            + "".join(
+                f"\n  {r['cpu_s']:7.1f} | {r['compile_s']:7.1f} {r['compiles']:5.0f} {r['cache_hits']:5.0f} | {m}"
+                for m, r in [*rows, ("all", total)]
+            )
+        )
+        top = sorted(((c, n) for n, c in _TEST_CPU_S.items()), reverse=True)[:15]
+        terminalreporter.write_line("costliest tests (CPU s):" + "".join(f"\n  {c:7.1f} {n}" for c, n in top))
+        if os.environ.get("COHAC_TEST_COSTS_OUT"):
+            path = os.environ["COHAC_TEST_COSTS_OUT"]
+            with open(path + ".tmp", "w") as f:
+                json.dump(
+                    {m: {k: round(v, 1) for k, v in r.items()} for m, r in sorted(_MODULE_COST.items())}, f, indent=1
+                )
+            os.replace(path + ".tmp", path)
     if _PEAK_MAPS:
         name, n = max(_PEAK_MAPS.items(), key=lambda kv: kv[1])
         terminalreporter.write_line(

@@ -377,8 +377,11 @@ def runs_sharding(runs: int, devices: int | None = None) -> jax.sharding.NamedSh
 
 
 def shard(tree: PyTree, sharding: jax.sharding.NamedSharding | None) -> PyTree:
-    """Place every leaf's leading (runs) axis on the mesh; no-op without one."""
-    return tree if sharding is None else jax.device_put(tree, sharding)
+    """Place every leaf's leading (runs) axis on the mesh; without one, commit it to the first local device.
+    Committing matters: a state restored from a checkpoint is committed, a fresh one from `init_state` is not,
+    and jit compiles a second executable for the same shapes when that differs (an in-process resume paid
+    every program twice)."""
+    return jax.device_put(tree, jax.local_devices()[0] if sharding is None else sharding)
 
 
 def test_keys(cfg: ExperimentConfig, phase: int) -> jax.Array:

@@ -213,3 +213,20 @@ def test_episode_counted_runs_get_env_steps_from_their_training_lengths():
     tests = pd.DataFrame({"run": [0, 0, 1, 1], "after_episodes": [2, 4, 2, 4], "mode": 0, "success": 0.5})
     got = env_steps_of({"tests": tests, "train": train})
     assert got.sort_values(["run", "after_episodes"])["env_steps"].to_list() == [8, 14, 2, 4]
+
+
+def test_the_ant_traces_under_brax_wrappers_and_pmaps_with_other_axis_names():
+    """Brax's SAC and PPO `pmap(env.reset)` (no axis name), then step the envs inside `pmap(..., axis_name='i')`.
+    The ant's MJX model, cached on its first use inside the first pmap, must not carry that pmap's mesh into the
+    second (issue 18: "context mesh AbstractMesh('i': 1) should match the aval mesh ..."). Tracing shows it:
+    nothing here compiles."""
+    from cohac_jax.envs import ant_reacher
+
+    ant_reacher.build_mjx_model.cache_clear()  # first use inside the pmap trace, as in Brax's train
+    env = brax_env("ant_reacher", "torque_sign", switch_every=2, max_actions=3)
+    w = brax_training.wrap(env, episode_length=3)
+    keys = jax.random.split(jax.random.PRNGKey(0), 2).reshape(1, 2, -1)
+    s = jax.eval_shape(jax.pmap(w.reset), keys)
+    act = jax.ShapeDtypeStruct((1, 2, env.action_size), jnp.float32)
+    n = jax.eval_shape(jax.pmap(w.step, axis_name="i"), s, act)
+    assert n.obs.shape == (1, 2, env.observation_size) and n.metrics["success"].shape == (1, 2)

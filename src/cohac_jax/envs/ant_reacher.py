@@ -33,6 +33,7 @@ traced swap: no recompile, and MJX's static fields never pass through vmap).
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import functools
 import importlib.util
@@ -119,9 +120,19 @@ def build_mj_model(timestep: float = 0.02, gear: float = 16.0) -> mujoco.MjModel
 @functools.lru_cache(maxsize=8)
 def build_mjx_model(timestep: float = 0.02, gear: float = 16.0) -> mjx.Model:
     """The MJX copy of `build_mj_model`, built once per setting on first use (not at import)."""
-    # first use is often inside a jit trace: evaluate eagerly so the cache holds concrete arrays, not tracers
-    with jax.ensure_compile_time_eval():
+    with top_level():
         return mjx.put_model(build_mj_model(timestep, gear), impl="jax")
+
+
+def top_level():
+    """Evaluate as at the top level, whatever trace the first use of a cached model happens in: eagerly (the
+    cache must hold concrete arrays, not tracers) and with no context mesh. Arrays made eagerly inside a
+    `pmap` (a shard_map since JAX 0.8) carry that pmap's mesh in their aval, and a later pmap under another
+    axis name (Brax's training loop, 'i', after its `pmap(env.reset)`) then refuses them (issue 18)."""
+    stack = contextlib.ExitStack()
+    stack.enter_context(jax.ensure_compile_time_eval())
+    stack.enter_context(jax.sharding.use_abstract_mesh(jax.sharding.AbstractMesh((), ())))
+    return stack
 
 
 @struct.dataclass
@@ -166,7 +177,7 @@ def mode_model_leaves(timestep: float, gear: float, table: ModeTable) -> tuple[t
         if values == defaults:
             stacked.append(base_leaves)
             continue
-        with jax.ensure_compile_time_eval():  # may run inside a jit trace: concrete arrays, not tracers
+        with top_level():  # may run inside a trace: concrete arrays, not tracers
             model = mjx.put_model(edit_model(build_mj_model(timestep, gear), *values), impl="jax")
         leaves, td = jax.tree_util.tree_flatten(model)
         if td != treedef:  # a static (non-array) field changed: one program cannot swap it

@@ -301,10 +301,11 @@ def bench_update_roofline(name: str = "reference-pendulum", n: int = 200) -> dic
         return min(ts) / n
 
     def loop(ac, ring, hp, key):
+        # the scan carries the raveled form, as `hac.learn` does
         def body(a, k):
-            return nets.update(a, replay.sample(ring, k, B, 0), hp)[0], None
+            return nets.update_flat(a, replay.sample(ring, k, B, 0), hp)[0], None
 
-        return jax.lax.scan(body, ac, jax.random.split(key, n))[0]
+        return nets.unflatten(jax.lax.scan(body, nets.flatten(ac), jax.random.split(key, n))[0])
 
     upd_s = best_of(jax.jit(loop), ac, ring, st.hp.ddpg, jax.random.PRNGKey(1))
     h = cfg.hac.hidden[0]

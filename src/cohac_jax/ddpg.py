@@ -10,11 +10,13 @@ a `DdpgHyper` of traced scalars, so a batch of runs can train with different val
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import jax
 import jax.numpy as jnp
 import optax
 from flax import struct
+from jax.flatten_util import ravel_pytree
 
 from cohac_jax.networks import Actor, Critic
 
@@ -49,10 +51,6 @@ class DdpgHyper:
 ADAM = optax.scale_by_adam()
 
 
-def sgd_step(params, direction, lr: jax.Array):
-    return jax.tree_util.tree_map(lambda p, u: p - lr * u, params, direction)
-
-
 @struct.dataclass
 class ActorCritic:
     """One module's actor-critic: params and optimiser states (targets are None when off)."""
@@ -63,6 +61,18 @@ class ActorCritic:
     critic_opt: optax.OptState
     target_actor: dict | None = None
     target_critic: dict | None = None
+
+
+@struct.dataclass
+class FlatActorCritic:
+    """`ActorCritic` with every params tree (and its Adam moments) raveled to one vector (`LevelNets.flatten`)."""
+
+    actor: jax.Array
+    critic: jax.Array
+    actor_opt: optax.OptState
+    critic_opt: optax.OptState
+    target_actor: jax.Array | None = None
+    target_critic: jax.Array | None = None
 
 
 @dataclass(frozen=True)
@@ -127,13 +137,15 @@ class LevelNets:
 
     # --- one minibatch update: critic, then actor (as in HAC) --------------------------------
     def update(self, ac: ActorCritic, batch: Transition, hp: DdpgHyper) -> tuple[ActorCritic, dict]:
+        """One update on the params trees, per-leaf Adam: what `hac.learn` runs for two critics and target
+        networks; `update_flat` is the same math on raveled vectors."""
         y = self.td_target(ac, batch, hp.gamma)
         c_loss, c_grad = jax.value_and_grad(self.critic_loss)(ac.critic, batch, y)
         c_dir, critic_opt = ADAM.update(c_grad, ac.critic_opt, ac.critic)
-        critic = sgd_step(ac.critic, c_dir, hp.critic_lr)
+        critic = jax.tree_util.tree_map(lambda p, u: p - hp.critic_lr * u, ac.critic, c_dir)
         a_loss, a_grad = jax.value_and_grad(self.actor_loss)(ac.actor, critic, batch)
         a_dir, actor_opt = ADAM.update(a_grad, ac.actor_opt, ac.actor)
-        actor = sgd_step(ac.actor, a_dir, hp.actor_lr)
+        actor = jax.tree_util.tree_map(lambda p, u: p - hp.actor_lr * u, ac.actor, a_dir)
         new = ac.replace(actor=actor, critic=critic, actor_opt=actor_opt, critic_opt=critic_opt)
         if self.target_networks:
             new = new.replace(
@@ -141,3 +153,65 @@ class LevelNets:
                 target_critic=optax.incremental_update(critic, ac.target_critic, hp.tau),
             )
         return new, {"critic_loss": c_loss, "actor_loss": a_loss, "q_mean": jnp.mean(y)}
+
+    @property
+    def flat_updates(self) -> bool:
+        """Whether `hac.learn` carries the raveled form. Not with two critics (nor target networks, for which
+        `hac.learn` runs its plain form): there the raveled form rounds the output biases' gradient sums
+        differently in a few last bits (`tests/test_learn_identical.py`), and results must not change."""
+        return not self.target_networks and self.n_critics == 1
+
+    def update_flat(self, ac: FlatActorCritic, batch: Transition, hp: DdpgHyper) -> tuple[FlatActorCritic, dict]:
+        """`update` on raveled vectors (`flatten`): Adam is elementwise, so one op per vector instead of one per
+        leaf gives the same numbers with fewer ops (docs/performance.md, session 7)."""
+        ua, uc = self._unravel
+        tree = ActorCritic(ua(ac.actor), uc(ac.critic), None, None)
+        if self.target_networks:
+            tree = tree.replace(target_actor=ua(ac.target_actor), target_critic=uc(ac.target_critic))
+        y = self.td_target(tree, batch, hp.gamma)
+        c_loss, c_grad = jax.value_and_grad(self.critic_loss)(tree.critic, batch, y)
+        c_dir, critic_opt = ADAM.update(ravel_pytree(c_grad)[0], ac.critic_opt, ac.critic)
+        critic = ac.critic - hp.critic_lr * c_dir
+        a_loss, a_grad = jax.value_and_grad(self.actor_loss)(tree.actor, uc(critic), batch)
+        a_dir, actor_opt = ADAM.update(ravel_pytree(a_grad)[0], ac.actor_opt, ac.actor)
+        actor = ac.actor - hp.actor_lr * a_dir
+        new = ac.replace(actor=actor, critic=critic, actor_opt=actor_opt, critic_opt=critic_opt)
+        if self.target_networks:
+            new = new.replace(
+                target_actor=optax.incremental_update(actor, ac.target_actor, hp.tau),
+                target_critic=optax.incremental_update(critic, ac.target_critic, hp.tau),
+            )
+        return new, {"critic_loss": c_loss, "actor_loss": a_loss, "q_mean": jnp.mean(y)}
+
+    # --- the raveled form of one module's ActorCritic -----------------------------------------
+    @cached_property
+    def _unravel(self):
+        """(actor, critic) vector -> params tree (static: from the init's shapes)."""
+        shapes = jax.eval_shape(self.init, jax.random.PRNGKey(0))
+        zeros = lambda t: jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), t)
+        return ravel_pytree(zeros(shapes.actor))[1], ravel_pytree(zeros(shapes.critic))[1]
+
+    def flatten(self, ac: ActorCritic) -> FlatActorCritic:
+        flat = lambda t: None if t is None else ravel_pytree(t)[0]
+        opt = lambda o: o._replace(mu=flat(o.mu), nu=flat(o.nu))
+        return FlatActorCritic(
+            flat(ac.actor),
+            flat(ac.critic),
+            opt(ac.actor_opt),
+            opt(ac.critic_opt),
+            flat(ac.target_actor),
+            flat(ac.target_critic),
+        )
+
+    def unflatten(self, ac: FlatActorCritic) -> ActorCritic:
+        ua, uc = self._unravel
+        tree = lambda u, v: None if v is None else u(v)
+        opt = lambda o, u: o._replace(mu=u(o.mu), nu=u(o.nu))
+        return ActorCritic(
+            ua(ac.actor),
+            uc(ac.critic),
+            opt(ac.actor_opt, ua),
+            opt(ac.critic_opt, uc),
+            tree(ua, ac.target_actor),
+            tree(uc, ac.target_critic),
+        )

@@ -55,6 +55,7 @@ from cohac_jax.hac_hindsight import (  # noqa: F401
 )
 from cohac_jax.hac_learning import (  # noqa: F401
     learn,
+    learn_runs,
 )
 from cohac_jax.hac_structure import (  # noqa: F401
     _JAX_PRECISION,
@@ -151,7 +152,7 @@ def train_episode(hac: Hac, wiring: Wiring, state: TrainState, env_params: PyTre
 
     trains = jax.vmap(trains_of)(rows_r, n_rows_r, pre)
     n_updates = hac.cfg.updates_per_episode * N
-    agent, losses = jax.vmap(lambda a, t, k: learn(hac, a, t, k, n_updates))(agent, trains, keys[:, 2])
+    agent, losses = learn_runs(hac, agent, trains, keys[:, 2], n_updates)
     # per-episode metrics (runs * N, ...) -> (runs, N, ...); per-run ones repeated over the run's episodes
     per_ep = lambda x: x.reshape(runs, N, *x.shape[1:])
     per_run_rep = lambda x: jnp.repeat(x[:, None], N, axis=1)

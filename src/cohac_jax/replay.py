@@ -60,8 +60,16 @@ def add(buffer: Buffer, rows: PyTree, valid: jax.Array, which: jax.Array | None 
 
 def sample(buffer: Buffer, key: jax.Array, batch_size: int, which: jax.Array | int = 0) -> PyTree:
     """A uniform minibatch (with replacement) from ring `which`; from an empty ring, row 0 repeated."""
+    return gather(buffer, sample_indices(buffer, key, batch_size, which), which)
+
+
+def sample_indices(buffer: Buffer, key: jax.Array, batch_size: int, which: jax.Array | int = 0) -> jax.Array:
+    """The rows `sample` draws: drawn apart from the gather, many minibatches' draws can be one batched call."""
     size = jnp.maximum(buffer.size[which], 1)
-    idx = jax.random.randint(key, (batch_size,), 0, size)
+    return jax.random.randint(key, (batch_size,), 0, size)
+
+
+def gather(buffer: Buffer, idx: jax.Array, which: jax.Array | int = 0) -> PyTree:
     return jax.tree_util.tree_map(lambda x: x[which, idx], buffer.data)
 
 

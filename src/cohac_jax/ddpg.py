@@ -162,12 +162,12 @@ class LevelNets:
         return not self.target_networks and self.n_critics == 1
 
     def update_flat(self, ac: FlatActorCritic, batch: Transition, hp: DdpgHyper) -> tuple[FlatActorCritic, dict]:
-        """`update` on raveled vectors (`flatten`): Adam is elementwise, so one op per vector instead of one per
-        leaf gives the same numbers with fewer ops (docs/performance.md, session 7)."""
+        """`update` on raveled vectors (`flatten`; one critic, no target networks): Adam is elementwise, so one op
+        per vector instead of one per leaf gives the same numbers with fewer ops (docs/performance.md, session 7)."""
+        if not self.flat_updates:
+            raise ValueError("update_flat: two critics and target networks update with `update` (flat_updates)")
         ua, uc = self._unravel
         tree = ActorCritic(ua(ac.actor), uc(ac.critic), None, None)
-        if self.target_networks:
-            tree = tree.replace(target_actor=ua(ac.target_actor), target_critic=uc(ac.target_critic))
         y = self.td_target(tree, batch, hp.gamma)
         c_loss, c_grad = jax.value_and_grad(self.critic_loss)(tree.critic, batch, y)
         c_dir, critic_opt = ADAM.update(ravel_pytree(c_grad)[0], ac.critic_opt, ac.critic)
@@ -176,11 +176,6 @@ class LevelNets:
         a_dir, actor_opt = ADAM.update(ravel_pytree(a_grad)[0], ac.actor_opt, ac.actor)
         actor = ac.actor - hp.actor_lr * a_dir
         new = ac.replace(actor=actor, critic=critic, actor_opt=actor_opt, critic_opt=critic_opt)
-        if self.target_networks:
-            new = new.replace(
-                target_actor=optax.incremental_update(actor, ac.target_actor, hp.tau),
-                target_critic=optax.incremental_update(critic, ac.target_critic, hp.tau),
-            )
         return new, {"critic_loss": c_loss, "actor_loss": a_loss, "q_mean": jnp.mean(y)}
 
     # --- the raveled form of one module's ActorCritic -----------------------------------------

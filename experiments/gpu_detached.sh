@@ -9,7 +9,9 @@
 # start installs the wheels of .whl (carry [".whl"]) and launches experiments/gpu_grid.py with the remaining
 # arguments; both modes then wait up to SECONDS (less if the job ends) and copy the job's archive
 # (grid.tar.gz, rewritten by the grid every 60 s), grid.json, claims.md and the logs into $OUT every 20 s,
-# so a call killed at its limit still returns the latest snapshot.
+# so a call killed at its limit still returns the latest snapshot. The environment passes through, e.g. the
+# determinism check docs/RESULTS.md asks for (session 7: hac's GPU runs differed from call to call):
+#   XLA_FLAGS=--xla_gpu_deterministic_ops=true bash experiments/gpu_detached.sh start 540 --presets fig5_3 --agents hac
 set -u
 mode=${1:?start|poll}; wait_s=${2:?seconds}; shift 2
 RET=/tmp/detached

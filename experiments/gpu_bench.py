@@ -1,6 +1,6 @@
 """The performance figures of docs/performance.md in one process (meant for one GPU call).
 
-    python experiments/gpu_bench.py --out DIR [--quick]
+    python experiments/gpu_bench.py --out DIR [--quick] [--first N] [--only KIND[:NAME],...]
 
 Writes DIR/bench.json after every measurement (a killed call keeps what it measured) and prints a line each.
 """
@@ -21,6 +21,11 @@ def main() -> None:
     ap.add_argument("--out", required=True)
     ap.add_argument("--quick", action="store_true", help="tiny sizes (a CPU check of the script)")
     ap.add_argument("--first", type=int, default=None, help="only the first N measurements of the plan")
+    ap.add_argument(
+        "--only",
+        default=None,
+        help="only these measurements, comma-separated KIND or KIND:NAME (e.g. ant_step,mujoco_c,training:ant)",
+    )
     args = ap.parse_args()
     q = args.quick
     ant_a = 20 if q else None  # the CPU check shortens ant episodes
@@ -48,6 +53,11 @@ def main() -> None:
         plan = [(k, {**a, "runs": min(a["runs"], 2)} if "runs" in a else a) for k, a in plan]
         plan = [(k, a) for k, a in plan if k != "training" or a["runs"] <= 8]
     plan = plan[: args.first] if args.first else plan
+    if args.only:
+        wanted = set(args.only.split(","))
+        plan = [(k, a) for k, a in plan if k in wanted or f"{k}:{a.get('name')}" in wanted]
+        if not plan:
+            raise SystemExit(f"--only {args.only}: no measurement of the plan matches")
     fns = {
         "training": B.bench_training,
         "test_phase": B.bench_test_phase,

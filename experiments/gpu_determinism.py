@@ -46,6 +46,13 @@ def _first_difference(a: list[list[str]], b: list[list[str]]) -> dict | None:
     return None if len(a) == len(b) else {"row": min(len(a), len(b)), "lengths": [len(a), len(b)]}
 
 
+def _write(record: dict, out: str) -> None:
+    tmp = os.path.join(out, "determinism.json.tmp")
+    with open(tmp, "w") as f:
+        json.dump(record, f, indent=1)
+    os.replace(tmp, os.path.join(out, "determinism.json"))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", required=True)
@@ -59,7 +66,7 @@ def main() -> None:
     settings = args.flags if args.flags is not None else ["", "--xla_gpu_deterministic_ops=true"]
     os.makedirs(args.out, exist_ok=True)
     record: dict = {"preset": args.preset, "agent": args.agent, "seeds": args.seeds, "episodes": args.episodes}
-    record["settings"] = []
+    record["settings"], refs = [], []
     for k, flags in enumerate(settings):
         procs, t0 = [], time.time()
         for c in range(args.copies):
@@ -86,14 +93,11 @@ def main() -> None:
             for i, c in enumerate(copies[1:], 1)
             if c["tables"] != ref
         }
-        entry["_ref"] = ref
         record["settings"].append(entry)
+        refs.append(ref)
+        record["settings_agree"] = all(r == refs[0] for r in refs)
+        _write(record, args.out)  # after every setting: a call cut short keeps what it checked
         print(f"XLA_FLAGS={flags!r}: {args.copies} copies, identical={entry['identical']}, {wall:.0f} s", flush=True)
-    refs = [s.pop("_ref") for s in record["settings"]]
-    record["settings_agree"] = all(r == refs[0] for r in refs)
-    with open(os.path.join(args.out, "determinism.json.tmp"), "w") as f:
-        json.dump(record, f, indent=1)
-    os.replace(os.path.join(args.out, "determinism.json.tmp"), os.path.join(args.out, "determinism.json"))
     print(json.dumps({k: v for k, v in record.items() if k != "settings"}), flush=True)
 
 

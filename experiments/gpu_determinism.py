@@ -1,13 +1,16 @@
 """Is a GPU training run reproducible from process to process? (docs/RESULTS.md, session 7: hac's and cohac's
 GPU tables differed between calls while ddpg's, flat CoHAC's and the oracle's matched byte for byte.)
 
-    python experiments/gpu_determinism.py --out DIR [--copies 2] [--episodes 100] [--flags= --flags=--xla_...]
+    python experiments/gpu_determinism.py --out DIR [--copies 2] [--episodes 100] [--flags=--xla_... ...]
 
 For every XLA_FLAGS setting, `copies` fresh processes train the same short run side by side (`cohac train`, the
 fig5_3 preset's agent at thesis size, no persistent compile cache, so each process compiles and autotunes on
 its own while the others load the card, as the grid's programs do). Then every results table is hashed and
 compared across the copies of a setting and across settings; DIR/determinism.json gets the hashes, the first
-differing row of each differing table and the wall times.
+differing row of each differing table and the wall times. Session 8 (H200) ran it with `--flags=` (before the
+package set `--xla_gpu_deterministic_ops=true` itself: XLA's defaults, copies differed) and with that flag
+(identical); since then the package sets it (`cohac_jax.xla_flags`), so XLA's defaults need
+`--flags=--xla_gpu_deterministic_ops=false`.
 """
 
 from __future__ import annotations
@@ -63,7 +66,8 @@ def main() -> None:
     ap.add_argument("--copies", type=int, default=2)
     ap.add_argument("--flags", action="append", default=None, help="one XLA_FLAGS setting per use ('' = none)")
     args = ap.parse_args()
-    settings = args.flags if args.flags is not None else ["", "--xla_gpu_deterministic_ops=true"]
+    # XLA's default kernels must be asked for: importing cohac_jax adds --xla_gpu_deterministic_ops=true otherwise
+    settings = args.flags or ["--xla_gpu_deterministic_ops=false", "--xla_gpu_deterministic_ops=true"]
     os.makedirs(args.out, exist_ok=True)
     record: dict = {"preset": args.preset, "agent": args.agent, "seeds": args.seeds, "episodes": args.episodes}
     record["settings"], refs = [], []

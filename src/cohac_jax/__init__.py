@@ -5,12 +5,16 @@ Public API: `Config` (= ExperimentConfig) and its parts, `presets`, `train`, `ev
 the package attribute is the function).
 """
 
-from cohac_jax import presets
-from cohac_jax.api import Results, evaluate, load, load_trained, train
-from cohac_jax.config import ConfigError, EnvConfig, HacConfig
-from cohac_jax.detector import DetectorConfig
-from cohac_jax.protocol import ExperimentConfig, ProtocolConfig
-from cohac_jax.search import search
+from cohac_jax import xla_flags
+
+xla_flags.apply()  # before any JAX backend starts (GPU runs reproducible across processes)
+
+from cohac_jax import presets  # noqa: E402
+from cohac_jax.api import Results, evaluate, load, load_trained, train  # noqa: E402
+from cohac_jax.config import ConfigError, EnvConfig, HacConfig  # noqa: E402
+from cohac_jax.detector import DetectorConfig  # noqa: E402
+from cohac_jax.protocol import ExperimentConfig, ProtocolConfig  # noqa: E402
+from cohac_jax.search import search  # noqa: E402
 
 Config = ExperimentConfig
 

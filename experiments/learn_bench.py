@@ -1,15 +1,15 @@
 """The reference workload's training chunk with `hac.learn`'s fast form against its plain form, in one process.
 
 Both programs are `protocol.train_chunk` of `bench.workload_config("reference-pendulum", R, E)` (what
-`cohac bench --workload reference-pendulum --runs R` times), compiled once with `hac_learning.learn_plain` (the
-code before session 7) and once with `hac_learning.learn`; with `--seq` also `learn` under
-`COHAC_SEQUENTIAL_UPDATES=1` (runs one after another: faster on a CPU, not bit-identical). Each is warmed up by one
+`cohac bench --workload reference-pendulum --runs R` times), compiled once with `learn_plain` (the code before
+session 7, as revision e8bce60 kept it) and once with `hac_learning.learn`. (Session 7's `--seq`, `learn` under
+`COHAC_SEQUENTIAL_UPDATES=1`, went with that knob in session 8: not adopted.) Each is warmed up by one
 chunk from the same initial state; the warm states are compared leaf by leaf (plain vs fast must be equal); then
 the same warm state is trained again, variants alternating, `--reps` times (min and median reported). `--torch DIR`
 times the public PyTorch HAC port's pendulum once per run count in the same process's run (DIR's `bench_ref.py`;
 the port's files live outside this repository, see docs/performance.md) with `--torch-python`.
 
-    python experiments/learn_bench.py --out runs/learn_bench.json --runs 1,5 --reps 5 --seq \
+    python experiments/learn_bench.py --out runs/learn_bench.json --runs 1,5 --reps 5 \
         --torch /work/wt/perf/runs/torch_ref --torch-python /work/wt/perf/runs/torchvenv/bin/python
 """
 
@@ -25,12 +25,12 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+from module_update_bench import old_learning
 
 from cohac_jax import bench, hac_learning, protocol
 
 
-def _compile(cfg, agent, modes, learn, seq: bool):
-    os.environ["COHAC_SEQUENTIAL_UPDATES"] = "1" if seq else "0"
+def _compile(cfg, agent, modes, learn):
     fast = hac_learning.learn
     hac_learning.learn = learn  # `learn_runs` looks `learn` up when the chunk is traced
     try:
@@ -39,7 +39,6 @@ def _compile(cfg, agent, modes, learn, seq: bool):
         return protocol.train_chunk.lower(agent, cfg.env.modes, 1, state, modes).compile()
     finally:
         hac_learning.learn = fast
-        os.environ.pop("COHAC_SEQUENTIAL_UPDATES")
 
 
 def _torch(directory: str, python: str, episodes: int) -> float:
@@ -56,7 +55,6 @@ def main() -> None:
     ap.add_argument("--runs", default="1,5")
     ap.add_argument("--episodes", type=int, default=2, help="training episodes per chunk")
     ap.add_argument("--reps", type=int, default=5)
-    ap.add_argument("--seq", action="store_true")
     ap.add_argument("--torch", default=None)
     ap.add_argument("--torch-python", default="python")
     ap.add_argument("--torch-episodes", type=int, default=3)
@@ -68,17 +66,15 @@ def main() -> None:
             json.dump(out, f, indent=1)
         os.replace(a.out + ".tmp", a.out)
 
-    variants = {"plain": (hac_learning.learn_plain, False), "fast": (hac_learning.learn, False)}
-    if a.seq:
-        variants["fast-seq"] = (hac_learning.learn, True)
+    variants = {"plain": old_learning("e8bce60").learn_plain, "fast": hac_learning.learn}
     for n in [int(x) for x in a.runs.split(",")]:
         cfg = bench.workload_config("reference-pendulum", n, a.episodes)
         agent = protocol.build_agent(cfg)
         modes = jnp.asarray(protocol.training_modes(cfg))
         compiled, warm, times, steps = {}, {}, {}, {}
-        for name, (learn, seq) in variants.items():
+        for name, learn in variants.items():
             t = time.perf_counter()
-            compiled[name] = _compile(cfg, agent, modes, learn, seq)
+            compiled[name] = _compile(cfg, agent, modes, learn)
             print(f"runs {n} {name}: compiled in {time.perf_counter() - t:.1f} s", flush=True)
             warm[name] = jax.block_until_ready(compiled[name](protocol.init_state(agent, cfg), modes)[0])
         leaves = {k: jax.tree_util.tree_leaves(v) for k, v in warm.items()}

@@ -1,20 +1,25 @@
-"""`hac_learning.learn`'s fast form (raveled Adam, rows drawn before the scan, the train mask after it; by default
-runs and modules vmapped) computes what the plain form computes, bit for bit.
+"""`hac_learning.learn`'s fast form (raveled Adam, rows drawn before the updates, the train mask after them, a moduled
+level's modules updated only where they train) computes what the plain form computes, bit for bit.
 
-The plain form, `hac_learning.learn_plain` (the code before session 7, which `learn` still runs for target
-networks): per update, each module samples its minibatch, updates its params trees with per-leaf Adam, and a module
-that does not train is masked back after every update. Every leaf of the state and every metric must be equal, not
-close."""
+The plain form, `hac_learning.learn_plain` (`learn` before session 7; what `learn` runs for target networks, whose
+soft updates the fast forms round differently), here with the DDPG step's own code before session 8 (`plain_update`;
+the library's shares one step with `update_flat` now): per update, each module of every level samples its
+minibatch, updates its params trees with per-leaf Adam, and a module that does not train is masked back after every
+update. Every leaf of the state and every metric must be equal, not
+close. Cases: CoHAC with 3 modules (the raveled form; in run 0 two modules train, in run 1 one) and the same with two
+critics (the params-tree form, where the raveled one is not identical)."""
 
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from cohac_jax import hac_learning, protocol
 from cohac_jax.config import EnvConfig, HacConfig
+from cohac_jax.ddpg import ADAM, LevelNets
 from cohac_jax.detector import DetectorConfig
 from cohac_jax.protocol import ExperimentConfig, ProtocolConfig
 
@@ -28,6 +33,24 @@ def config(agent: str, **hac) -> ExperimentConfig:
         protocol=ProtocolConfig(episodes=2, test_every=2, test_episodes_per_mode=1, chunk_episodes=2),
         seeds=(0, 1),
     )
+
+
+def plain_update(nets, ac, batch, hp):
+    """`ddpg.LevelNets.update` as it was before session 8 (its own code, beside `update_flat`'s)."""
+    y = nets.td_target(ac, batch, hp.gamma)
+    c_loss, c_grad = jax.value_and_grad(nets.critic_loss)(ac.critic, batch, y)
+    c_dir, critic_opt = ADAM.update(c_grad, ac.critic_opt, ac.critic)
+    critic = jax.tree_util.tree_map(lambda p, u: p - hp.critic_lr * u, ac.critic, c_dir)
+    a_loss, a_grad = jax.value_and_grad(nets.actor_loss)(ac.actor, critic, batch)
+    a_dir, actor_opt = ADAM.update(a_grad, ac.actor_opt, ac.actor)
+    actor = jax.tree_util.tree_map(lambda p, u: p - hp.actor_lr * u, ac.actor, a_dir)
+    new = ac.replace(actor=actor, critic=critic, actor_opt=actor_opt, critic_opt=critic_opt)
+    if nets.target_networks:
+        new = new.replace(
+            target_actor=optax.incremental_update(actor, ac.target_actor, hp.tau),
+            target_critic=optax.incremental_update(critic, ac.target_critic, hp.tau),
+        )
+    return new, {"critic_loss": c_loss, "actor_loss": a_loss, "q_mean": jnp.mean(y)}
 
 
 def agent_with_rings(cfg: ExperimentConfig):
@@ -46,13 +69,14 @@ def agent_with_rings(cfg: ExperimentConfig):
 
 @pytest.mark.parametrize(
     ("agent", "hac"),
-    [("cohac", {}), ("hac", {"double_q": True})],
-    ids=["cohac", "hac-double-q"],
+    [("cohac", {}), ("cohac", {"double_q": True})],
+    ids=["cohac", "cohac-double-q"],
 )
-def test_fast_learn_equals_the_plain_form_bit_for_bit(agent, hac):
+def test_fast_learn_equals_the_plain_form_bit_for_bit(agent, hac, monkeypatch):
     cfg = config(agent, **hac)
     h, state, trains = agent_with_rings(cfg)
     assert max(lv.n_modules for lv in h.levels) == (3 if agent == "cohac" else 1)
+    assert [lv.nets.flat_updates for lv in h.levels] == [not hac] * h.L
     keys = jax.random.split(jax.random.PRNGKey(3), 2)
     n = 5
 
@@ -60,8 +84,9 @@ def test_fast_learn_equals_the_plain_form_bit_for_bit(agent, hac):
         with jax.default_matmul_precision("float32"):
             return jax.jit(fn)(state, trains, keys)
 
-    want = run(lambda s, t, k: jax.vmap(lambda a, tt, kk: hac_learning.learn_plain(h, a, tt, kk, n))(s, t, k))
-    assert not hac_learning.sequential_updates()  # off unless COHAC_SEQUENTIAL_UPDATES=1 (not bit-identical)
+    with monkeypatch.context() as patch:
+        patch.setattr(LevelNets, "update", plain_update)
+        want = run(lambda s, t, k: jax.vmap(lambda a, tt, kk: hac_learning.learn_plain(h, a, tt, kk, n))(s, t, k))
     got = {"default": run(lambda s, t, k: hac_learning.learn_runs(h, s, t, k, n))}
     paths = [jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_flatten_with_path(want)[0]]
     for how, out in got.items():

@@ -138,27 +138,15 @@ class LevelNets:
     # --- one minibatch update: critic, then actor (as in HAC) --------------------------------
     def update(self, ac: ActorCritic, batch: Transition, hp: DdpgHyper) -> tuple[ActorCritic, dict]:
         """One update on the params trees, per-leaf Adam: what `hac.learn` runs for two critics and target
-        networks; `update_flat` is the same math on raveled vectors."""
-        y = self.td_target(ac, batch, hp.gamma)
-        c_loss, c_grad = jax.value_and_grad(self.critic_loss)(ac.critic, batch, y)
-        c_dir, critic_opt = ADAM.update(c_grad, ac.critic_opt, ac.critic)
-        critic = jax.tree_util.tree_map(lambda p, u: p - hp.critic_lr * u, ac.critic, c_dir)
-        a_loss, a_grad = jax.value_and_grad(self.actor_loss)(ac.actor, critic, batch)
-        a_dir, actor_opt = ADAM.update(a_grad, ac.actor_opt, ac.actor)
-        actor = jax.tree_util.tree_map(lambda p, u: p - hp.actor_lr * u, ac.actor, a_dir)
-        new = ac.replace(actor=actor, critic=critic, actor_opt=actor_opt, critic_opt=critic_opt)
-        if self.target_networks:
-            new = new.replace(
-                target_actor=optax.incremental_update(actor, ac.target_actor, hp.tau),
-                target_critic=optax.incremental_update(critic, ac.target_critic, hp.tau),
-            )
-        return new, {"critic_loss": c_loss, "actor_loss": a_loss, "q_mean": jnp.mean(y)}
+        networks (`flat_updates`); `update_flat` is the same step on raveled vectors."""
+        same = lambda t: t
+        return self._update(ac, batch, hp, same, same, same)
 
     @property
     def flat_updates(self) -> bool:
-        """Whether `hac.learn` carries the raveled form. Not with two critics (nor target networks, for which
-        `hac.learn` runs its plain form): there the raveled form rounds the output biases' gradient sums
-        differently in a few last bits (`tests/test_learn_identical.py`), and results must not change."""
+        """Whether `hac.learn` carries the raveled form. Not with two critics nor target networks: there the raveled
+        form rounds the output biases' gradient sums and the soft updates differently in a few last bits
+        (`tests/test_learn_identical.py`, session 7), and results must not change."""
         return not self.target_networks and self.n_critics == 1
 
     def update_flat(self, ac: FlatActorCritic, batch: Transition, hp: DdpgHyper) -> tuple[FlatActorCritic, dict]:
@@ -167,15 +155,27 @@ class LevelNets:
         if not self.flat_updates:
             raise ValueError("update_flat: two critics and target networks update with `update` (flat_updates)")
         ua, uc = self._unravel
-        tree = ActorCritic(ua(ac.actor), uc(ac.critic), None, None)
+        return self._update(ac, batch, hp, ua, uc, lambda g: ravel_pytree(g)[0])
+
+    def _update(self, ac, batch: Transition, hp: DdpgHyper, actor_view, critic_view, ravel):
+        """The DDPG step on params held in either form: `*_view` turns a held actor / critic into its params tree
+        (the identity for trees), `ravel` a gradient tree into the held form. Adam and the step act on the held
+        form (one op per vector when raveled); the losses and gradients on the trees."""
+        step = lambda p, d, lr: jax.tree_util.tree_map(lambda x, u: x - lr * u, p, d)
+        tree = ac.replace(actor=actor_view(ac.actor), critic=critic_view(ac.critic))
         y = self.td_target(tree, batch, hp.gamma)
         c_loss, c_grad = jax.value_and_grad(self.critic_loss)(tree.critic, batch, y)
-        c_dir, critic_opt = ADAM.update(ravel_pytree(c_grad)[0], ac.critic_opt, ac.critic)
-        critic = ac.critic - hp.critic_lr * c_dir
-        a_loss, a_grad = jax.value_and_grad(self.actor_loss)(tree.actor, uc(critic), batch)
-        a_dir, actor_opt = ADAM.update(ravel_pytree(a_grad)[0], ac.actor_opt, ac.actor)
-        actor = ac.actor - hp.actor_lr * a_dir
+        c_dir, critic_opt = ADAM.update(ravel(c_grad), ac.critic_opt, ac.critic)
+        critic = step(ac.critic, c_dir, hp.critic_lr)
+        a_loss, a_grad = jax.value_and_grad(self.actor_loss)(tree.actor, critic_view(critic), batch)
+        a_dir, actor_opt = ADAM.update(ravel(a_grad), ac.actor_opt, ac.actor)
+        actor = step(ac.actor, a_dir, hp.actor_lr)
         new = ac.replace(actor=actor, critic=critic, actor_opt=actor_opt, critic_opt=critic_opt)
+        if self.target_networks:
+            new = new.replace(
+                target_actor=optax.incremental_update(actor, ac.target_actor, hp.tau),
+                target_critic=optax.incremental_update(critic, ac.target_critic, hp.tau),
+            )
         return new, {"critic_loss": c_loss, "actor_loss": a_loss, "q_mean": jnp.mean(y)}
 
     # --- the raveled form of one module's ActorCritic -----------------------------------------

@@ -39,7 +39,8 @@ def measure(preset: str, agent: str, seeds: int, episodes: int, overrides: list[
         return out
 
     built = P.build_agent(cfg)
-    state = timed("init", lambda: jax.block_until_ready(P.init_state(built, cfg)))
+    # committed like `protocol.run`'s state (`shard`): else the second chunk compiles again for a committed one
+    state = timed("init", lambda: jax.block_until_ready(P.shard(P.init_state(built, cfg), None)))
     modes = P.training_modes(cfg)
     for i in range(2):
         chunk = P.Chunk("train", i * episodes, episodes)

@@ -1,5 +1,6 @@
 import gc
 import json
+import logging
 import os
 import resource
 
@@ -140,6 +141,8 @@ def _on_duration(event: str, seconds: float, **_) -> None:
     if event == "/jax/core/compile/backend_compile_duration":  # a compile, or its load from the disk cache
         _COUNTED["compile_s"] += seconds
         _COUNTED["compiles"] += 1
+        if _COMPILES and "s" not in _COMPILES[-1]:
+            _COMPILES[-1]["s"] = round(seconds, 3)
 
 
 def _on_event(event: str, **_) -> None:
@@ -149,6 +152,32 @@ def _on_event(event: str, **_) -> None:
 
 jax.monitoring.register_event_duration_secs_listener(_on_duration)
 jax.monitoring.register_event_listener(_on_event)
+
+# `COHAC_TEST_COMPILES_OUT=PATH`: every XLA compile of this process (program name, persistent-cache key, hit or
+# miss, compile seconds) with the test it happened in, one JSON line each, to PATH.<worker>.jsonl: a program
+# compiled by several tests or modules has one key (how the suite's duplicated compile work was found).
+_COMPILES_OUT = os.environ.get("COHAC_TEST_COMPILES_OUT")
+_COMPILES: list[dict] = []
+_CURRENT_TEST = [""]
+
+
+class _CompileLog(logging.Handler):
+    def emit(self, record: logging.LogRecord) -> None:
+        msg = record.getMessage()
+        for head, hit in (
+            ("Persistent compilation cache hit for '", True),
+            ("PERSISTENT COMPILATION CACHE MISS for '", False),
+        ):
+            if msg.startswith(head):
+                name, _, key = msg[len(head) :].partition("' with key ")
+                _COMPILES.append({"test": _CURRENT_TEST[0], "name": name, "key": key.strip("'")[-24:], "hit": hit})
+
+
+if _COMPILES_OUT:
+    _log = logging.getLogger("jax._src.compiler")
+    _log.setLevel(logging.DEBUG)
+    _log.propagate = False
+    _log.addHandler(_CompileLog())
 
 
 def _costs_now() -> dict[str, float]:
@@ -168,6 +197,7 @@ def pytest_runtest_makereport(item, call):
 
 
 def pytest_runtest_setup(item):
+    _CURRENT_TEST[0] = item.nodeid
     # the time before the first test (imports, collection) is no test's
     if not hasattr(item.session, "_cost_mark"):
         item.session._cost_mark = _costs_now()
@@ -182,6 +212,17 @@ def pytest_runtest_logreport(report):
     for k, v in report.user_properties:
         if k in row:
             row[k] += v
+
+
+def _write_compiles() -> None:
+    if _COMPILES_OUT and _COMPILES:
+        path = f"{_COMPILES_OUT}.{os.environ.get('PYTEST_XDIST_WORKER', 'main')}.jsonl"
+        with open(path, "w") as f:
+            f.writelines(json.dumps(c) + "\n" for c in _COMPILES)
+
+
+def pytest_sessionfinish(session):
+    _write_compiles()  # under xdist the workers' summaries are not printed: each worker writes its own file
 
 
 def pytest_terminal_summary(terminalreporter):
@@ -210,6 +251,13 @@ def pytest_terminal_summary(terminalreporter):
                     {m: {k: round(v, 1) for k, v in r.items()} for m, r in sorted(_MODULE_COST.items())}, f, indent=1
                 )
             os.replace(path + ".tmp", path)
+        if os.environ.get("COHAC_TEST_TIMES_OUT"):  # every test's CPU seconds (for finding the costly ones)
+            with open(os.environ["COHAC_TEST_TIMES_OUT"], "w") as f:
+                json.dump(
+                    {n: round(c, 1) for c, n in sorted(((c, n) for n, c in _TEST_CPU_S.items()), reverse=True)},
+                    f,
+                    indent=1,
+                )
     if _PEAK_MAPS:
         name, n = max(_PEAK_MAPS.items(), key=lambda kv: kv[1])
         terminalreporter.write_line(

@@ -93,33 +93,53 @@ def pytest_configure(config):
         config.option.loadscopereorder = False
 
 
+# Modules that compile the same programs (the same tiny configs, on purpose) run on one worker, one after another
+# in this order: the first compiles a program, the later ones find it in the worker's jit caches (or, where the
+# caches were dropped, on disk: a disk-cache hit still pays tracing and lowering), their child processes on disk.
+# Apart, two workers would compile the same program at the same time, neither finding it on disk.
+SHARED_WORKER: tuple[tuple[str, ...], ...] = (
+    # quick-smoke's cohac and hac, alone (2 runs) and as 2-setting populations (4 runs); search and CLI workers
+    ("test_api", "test_search", "test_cli", "test_render", "test_cpu_sweep"),
+    # main-smoke's agents: test_agents trains them in-process, `cohac run --smoke`'s agent processes load them
+    ("test_agents", "test_main_job", "test_mode_table"),
+    # test_protocol's tiny runs
+    ("test_protocol", "test_sharding", "test_progress", "test_reliability"),
+)
+
+
+def xdist_group_of(module: str) -> tuple[str, int]:
+    """The xdist group of a test module's tests, and the module's place in it."""
+    for members in SHARED_WORKER:
+        if module in members:
+            return members[0], members.index(module)
+    return module, 0
+
+
 @pytest.hookimpl(trylast=True)  # after pytest's own reordering by fixture scope, which keeps modules together
 def pytest_collection_modifyitems(config, items):
     """Under pytest-xdist (`--dist loadgroup`), every test of a module runs on one worker (an xdist group per
-    module): its tests share compiled programs (the same shapes, often on purpose) and module-scoped fixtures (a
-    trained run), which a worker builds once; the bit-exact modules' tests, one program each, are spread. The
-    work goes out costliest first (the last measured whole run's CPU seconds per module; a module missing from
-    it counts as the costliest), so that no long module starts last while the other worker has nothing to do."""
+    module, or per set of modules in `SHARED_WORKER`): its tests share compiled programs (the same shapes, often
+    on purpose) and module-scoped fixtures (a trained run), which a worker builds once. The work goes out
+    costliest first (the last measured whole run's CPU seconds per module, summed over a group; a module missing
+    from it counts as the costliest), so that no long group starts last while the other worker has nothing to do."""
     costs = _module_costs()
     default = max(costs.values(), default=0.0)
     module_of = {id(item): getattr(getattr(item, "module", None), "__name__", "") for item in items}
-    n_tests: dict[str, int] = {}
-    for item in items:
-        n_tests[module_of[id(item)]] = n_tests.get(module_of[id(item)], 0) + 1
     units: dict[str, list] = {}
-    unit_cost: dict[str, float] = {}
+    unit_modules: dict[str, set[str]] = {}
+    place: dict[int, int] = {}
     for item in items:
         name = module_of[id(item)]
-        cost = costs.get(f"{name}.py", default)
-        if name and name not in BIT_EXACT_MODULES:
-            unit = name
-            item.add_marker(pytest.mark.xdist_group(name))
+        if name:
+            unit, place[id(item)] = xdist_group_of(name)
+            item.add_marker(pytest.mark.xdist_group(unit))
         else:
-            unit, cost = item.nodeid, cost / n_tests[name]
+            unit, place[id(item)] = item.nodeid, 0
         units.setdefault(unit, []).append(item)
-        unit_cost[unit] = cost
+        unit_modules.setdefault(unit, set()).add(name)
+    unit_cost = {u: sum(costs.get(f"{m}.py", default) for m in ms) for u, ms in unit_modules.items()}
     order = sorted(units, key=lambda u: -unit_cost[u])  # stable: collection order among equals
-    items[:] = [item for unit in order for item in units[unit]]
+    items[:] = [item for unit in order for item in sorted(units[unit], key=lambda it: place[id(it)])]
 
 
 # The suite must end under 15 minutes on the 2-core CI machine; a test (its share of a module's fixture included)

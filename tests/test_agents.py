@@ -4,7 +4,7 @@ import jax
 import numpy as np
 import pytest
 
-from cohac_jax import protocol
+from cohac_jax import presets, protocol
 from cohac_jax.agents import AGENTS, make_agent
 from cohac_jax.config import ConfigError, EnvConfig, HacConfig
 from cohac_jax.detector import DetectorConfig
@@ -12,25 +12,21 @@ from cohac_jax.envs import make_env
 from cohac_jax.protocol import ExperimentConfig, ProtocolConfig
 
 TINY_HAC = HacConfig(levels=2, horizon=6, hidden=(16,), batch_size=32, updates_per_episode=2, buffer_episodes=3)
+# the main job's smoke config (4 episodes of 40 actions, 2 seeds, a test phase every 2 episodes): its cohac, hac and
+# oracle are the programs `cohac run --smoke` (test_main_job, the same worker: conftest.SHARED_WORKER) then finds
+# in the disk cache
+MAIN_SMOKE = dict(presets.get("main-smoke").runs)
 
 
 def tiny(agent: str, **kw) -> ExperimentConfig:
-    return ExperimentConfig(
-        agent=agent,
-        env=EnvConfig(modes="torque_sign", max_actions=36, switch_every=2),
-        hac=TINY_HAC,
-        detector=DetectorConfig(max_modules=2, known_modes=2, window=12, batch_size=8, warmup_windows=1),
-        protocol=ProtocolConfig(episodes=4, test_every=4, test_episodes_per_mode=1, chunk_episodes=4),
-        seeds=(0, 1),
-        **kw,
-    )
+    return MAIN_SMOKE.get(agent, MAIN_SMOKE["cohac"]).replace(agent=agent, **kw)
 
 
 @pytest.mark.parametrize("agent", AGENTS)
 def test_every_agent_trains_tests_and_checkpoints(agent, tmp_path):
     res = protocol.run(tiny(agent), out=str(tmp_path), progress=False)
     train, tests = res["train"], res["tests"]
-    assert len(train) == 4 * 2 and len(tests) == 2 * 2
+    assert len(train) == 4 * 2 and len(tests) == 2 * 2 * 2  # episodes x seeds; phases x modes x seeds
     losses = train[[c for c in train if c.startswith("critic_loss_")]].to_numpy()
     assert np.isfinite(losses).all() and (losses > 0).any()  # the critics actually trained
     assert train["true_mode"].tolist()[:4] == [0, 0, 0, 0] and set(train["true_mode"]) == {0, 1}

@@ -140,8 +140,12 @@ def test_named_set_fingerprints_are_unchanged():
 
 
 def test_a_named_set_runs_exactly_as_its_table():
-    named = protocol.run(tiny("hac", EnvConfig(modes="torque_sign", max_actions=36, switch_every=2)), progress=False)
-    table = tiny("hac", EnvConfig(mode_table={"torque_sign": [1, -1]}, max_actions=36, switch_every=2))
+    # the main job's smoke hac: test_agents' program (the same worker: conftest.SHARED_WORKER)
+    cfg = dict(presets.get("main-smoke").runs)["hac"]
+    assert cfg.env.modes == "torque_sign" and cfg.env.mode_table is None
+    named = protocol.run(cfg, progress=False)
+    table = cfg.replace(env=cfg.env.replace(mode_table={"torque_sign": [1, -1]}))
+    assert table.env.modes == "custom"
     as_table = protocol.run(table, progress=False)
     for t in ("train", "tests"):
         pd.testing.assert_frame_equal(named[t], as_table[t])

@@ -107,8 +107,8 @@ def test_kill_at_random_moments_and_resume_equals_uninterrupted(tmp_path):
 
 
 def test_output_dir_is_protected(tmp_path):
-    cfg = tiny("hac", episodes=2)
-    cfg = cfg.replace(protocol=cfg.protocol.replace(test_every=2, test_episodes_per_mode=1, chunk_episodes=2))
+    cfg = tiny("hac", episodes=2)  # the kill test's programs (2-episode chunks, 2 test episodes per mode)
+    cfg = cfg.replace(protocol=cfg.protocol.replace(test_every=2, chunk_episodes=2))
     protocol.run(cfg, out=str(tmp_path), progress=False)
     before = (tmp_path / "train.csv").read_text()
     with pytest.raises(protocol.RunDirError, match="already holds results"):
@@ -175,7 +175,8 @@ def _phase(cfg, parallel):
     agent = protocol.build_agent(cfg)
     state = protocol.init_state(agent, cfg)
     modes = protocol.training_modes(cfg)
-    state, _ = protocol.run_chunk(agent, cfg, state, protocol.Chunk("train", 0, 4), modes)
+    # 5 episodes: tiny(chunk=5)'s training program (compiled by the chunk-size test)
+    state, _ = protocol.run_chunk(agent, cfg, state, protocol.Chunk("train", 0, 5), modes)
     m = protocol.test_phase(agent, cfg.env.modes, 2, 5, parallel, state, protocol.test_keys(cfg, 0))
     return {k: np.asarray(v) for k, v in m.items()}
 

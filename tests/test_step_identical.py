@@ -97,7 +97,7 @@ def test_matmul_precision_is_validated_and_reaches_the_compiled_program():
     assert H.matmul_precision(HacConfig()) == H.MATMUL_DEFAULTS[jax.default_backend()]
     cfg = tiny("hac", matmul_precision="bfloat16")
     a = protocol.build_agent(cfg)
-    state = protocol.init_state(a, cfg)
+    state = jax.eval_shape(lambda: protocol.init_state(a, cfg))  # lowering needs the state's shapes only
     modes = np.asarray(protocol.training_modes(cfg))[:, :1]
     text = protocol.train_chunk.lower(a, cfg.env.modes, 1, state, modes).as_text()
     # every matmul of the program (acting, updates) carries the bfloat16 algorithm

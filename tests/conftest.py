@@ -237,8 +237,9 @@ def pytest_runtest_logreport(report):
 def _write_compiles() -> None:
     if _COMPILES_OUT and _COMPILES:
         path = f"{_COMPILES_OUT}.{os.environ.get('PYTEST_XDIST_WORKER', 'main')}.jsonl"
-        with open(path, "w") as f:
+        with open(path + ".tmp", "w") as f:
             f.writelines(json.dumps(c) + "\n" for c in _COMPILES)
+        os.replace(path + ".tmp", path)
 
 
 def pytest_sessionfinish(session):
@@ -272,12 +273,14 @@ def pytest_terminal_summary(terminalreporter):
                 )
             os.replace(path + ".tmp", path)
         if os.environ.get("COHAC_TEST_TIMES_OUT"):  # every test's CPU seconds (for finding the costly ones)
-            with open(os.environ["COHAC_TEST_TIMES_OUT"], "w") as f:
+            times = os.environ["COHAC_TEST_TIMES_OUT"]
+            with open(times + ".tmp", "w") as f:
                 json.dump(
                     {n: round(c, 1) for c, n in sorted(((c, n) for n, c in _TEST_CPU_S.items()), reverse=True)},
                     f,
                     indent=1,
                 )
+            os.replace(times + ".tmp", times)
     if _PEAK_MAPS:
         name, n = max(_PEAK_MAPS.items(), key=lambda kv: kv[1])
         terminalreporter.write_line(

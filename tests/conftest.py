@@ -1,5 +1,6 @@
 import gc
 import json
+import logging
 import os
 import resource
 
@@ -92,33 +93,53 @@ def pytest_configure(config):
         config.option.loadscopereorder = False
 
 
+# Modules that compile the same programs (the same tiny configs, on purpose) run on one worker, one after another
+# in this order: the first compiles a program, the later ones find it in the worker's jit caches (or, where the
+# caches were dropped, on disk: a disk-cache hit still pays tracing and lowering), their child processes on disk.
+# Apart, two workers would compile the same program at the same time, neither finding it on disk.
+SHARED_WORKER: tuple[tuple[str, ...], ...] = (
+    # quick-smoke's cohac and hac, alone (2 runs) and as 2-setting populations (4 runs); search and CLI workers
+    ("test_api", "test_search", "test_cli", "test_render", "test_cpu_sweep"),
+    # main-smoke's agents: test_agents trains them in-process, `cohac run --smoke`'s agent processes load them
+    ("test_agents", "test_main_job", "test_mode_table"),
+    # test_protocol's tiny runs
+    ("test_protocol", "test_sharding", "test_progress", "test_reliability"),
+)
+
+
+def xdist_group_of(module: str) -> tuple[str, int]:
+    """The xdist group of a test module's tests, and the module's place in it."""
+    for members in SHARED_WORKER:
+        if module in members:
+            return members[0], members.index(module)
+    return module, 0
+
+
 @pytest.hookimpl(trylast=True)  # after pytest's own reordering by fixture scope, which keeps modules together
 def pytest_collection_modifyitems(config, items):
     """Under pytest-xdist (`--dist loadgroup`), every test of a module runs on one worker (an xdist group per
-    module): its tests share compiled programs (the same shapes, often on purpose) and module-scoped fixtures (a
-    trained run), which a worker builds once; the bit-exact modules' tests, one program each, are spread. The
-    work goes out costliest first (the last measured whole run's CPU seconds per module; a module missing from
-    it counts as the costliest), so that no long module starts last while the other worker has nothing to do."""
+    module, or per set of modules in `SHARED_WORKER`): its tests share compiled programs (the same shapes, often
+    on purpose) and module-scoped fixtures (a trained run), which a worker builds once. The work goes out
+    costliest first (the last measured whole run's CPU seconds per module, summed over a group; a module missing
+    from it counts as the costliest), so that no long group starts last while the other worker has nothing to do."""
     costs = _module_costs()
     default = max(costs.values(), default=0.0)
     module_of = {id(item): getattr(getattr(item, "module", None), "__name__", "") for item in items}
-    n_tests: dict[str, int] = {}
-    for item in items:
-        n_tests[module_of[id(item)]] = n_tests.get(module_of[id(item)], 0) + 1
     units: dict[str, list] = {}
-    unit_cost: dict[str, float] = {}
+    unit_modules: dict[str, set[str]] = {}
+    place: dict[int, int] = {}
     for item in items:
         name = module_of[id(item)]
-        cost = costs.get(f"{name}.py", default)
-        if name and name not in BIT_EXACT_MODULES:
-            unit = name
-            item.add_marker(pytest.mark.xdist_group(name))
+        if name:
+            unit, place[id(item)] = xdist_group_of(name)
+            item.add_marker(pytest.mark.xdist_group(unit))
         else:
-            unit, cost = item.nodeid, cost / n_tests[name]
+            unit, place[id(item)] = item.nodeid, 0
         units.setdefault(unit, []).append(item)
-        unit_cost[unit] = cost
+        unit_modules.setdefault(unit, set()).add(name)
+    unit_cost = {u: sum(costs.get(f"{m}.py", default) for m in ms) for u, ms in unit_modules.items()}
     order = sorted(units, key=lambda u: -unit_cost[u])  # stable: collection order among equals
-    items[:] = [item for unit in order for item in units[unit]]
+    items[:] = [item for unit in order for item in sorted(units[unit], key=lambda it: place[id(it)])]
 
 
 # The suite must end under 15 minutes on the 2-core CI machine; a test (its share of a module's fixture included)
@@ -140,6 +161,8 @@ def _on_duration(event: str, seconds: float, **_) -> None:
     if event == "/jax/core/compile/backend_compile_duration":  # a compile, or its load from the disk cache
         _COUNTED["compile_s"] += seconds
         _COUNTED["compiles"] += 1
+        if _COMPILES and "s" not in _COMPILES[-1]:
+            _COMPILES[-1]["s"] = round(seconds, 3)
 
 
 def _on_event(event: str, **_) -> None:
@@ -149,6 +172,32 @@ def _on_event(event: str, **_) -> None:
 
 jax.monitoring.register_event_duration_secs_listener(_on_duration)
 jax.monitoring.register_event_listener(_on_event)
+
+# `COHAC_TEST_COMPILES_OUT=PATH`: every XLA compile of this process (program name, persistent-cache key, hit or
+# miss, compile seconds) with the test it happened in, one JSON line each, to PATH.<worker>.jsonl: a program
+# compiled by several tests or modules has one key (how the suite's duplicated compile work was found).
+_COMPILES_OUT = os.environ.get("COHAC_TEST_COMPILES_OUT")
+_COMPILES: list[dict] = []
+_CURRENT_TEST = [""]
+
+
+class _CompileLog(logging.Handler):
+    def emit(self, record: logging.LogRecord) -> None:
+        msg = record.getMessage()
+        for head, hit in (
+            ("Persistent compilation cache hit for '", True),
+            ("PERSISTENT COMPILATION CACHE MISS for '", False),
+        ):
+            if msg.startswith(head):
+                name, _, key = msg[len(head) :].partition("' with key ")
+                _COMPILES.append({"test": _CURRENT_TEST[0], "name": name, "key": key.strip("'")[-24:], "hit": hit})
+
+
+if _COMPILES_OUT:
+    _log = logging.getLogger("jax._src.compiler")
+    _log.setLevel(logging.DEBUG)
+    _log.propagate = False
+    _log.addHandler(_CompileLog())
 
 
 def _costs_now() -> dict[str, float]:
@@ -168,6 +217,7 @@ def pytest_runtest_makereport(item, call):
 
 
 def pytest_runtest_setup(item):
+    _CURRENT_TEST[0] = item.nodeid
     # the time before the first test (imports, collection) is no test's
     if not hasattr(item.session, "_cost_mark"):
         item.session._cost_mark = _costs_now()
@@ -182,6 +232,18 @@ def pytest_runtest_logreport(report):
     for k, v in report.user_properties:
         if k in row:
             row[k] += v
+
+
+def _write_compiles() -> None:
+    if _COMPILES_OUT and _COMPILES:
+        path = f"{_COMPILES_OUT}.{os.environ.get('PYTEST_XDIST_WORKER', 'main')}.jsonl"
+        with open(path + ".tmp", "w") as f:
+            f.writelines(json.dumps(c) + "\n" for c in _COMPILES)
+        os.replace(path + ".tmp", path)
+
+
+def pytest_sessionfinish(session):
+    _write_compiles()  # under xdist the workers' summaries are not printed: each worker writes its own file
 
 
 def pytest_terminal_summary(terminalreporter):
@@ -210,6 +272,15 @@ def pytest_terminal_summary(terminalreporter):
                     {m: {k: round(v, 1) for k, v in r.items()} for m, r in sorted(_MODULE_COST.items())}, f, indent=1
                 )
             os.replace(path + ".tmp", path)
+        if os.environ.get("COHAC_TEST_TIMES_OUT"):  # every test's CPU seconds (for finding the costly ones)
+            times = os.environ["COHAC_TEST_TIMES_OUT"]
+            with open(times + ".tmp", "w") as f:
+                json.dump(
+                    {n: round(c, 1) for c, n in sorted(((c, n) for n, c in _TEST_CPU_S.items()), reverse=True)},
+                    f,
+                    indent=1,
+                )
+            os.replace(times + ".tmp", times)
     if _PEAK_MAPS:
         name, n = max(_PEAK_MAPS.items(), key=lambda kv: kv[1])
         terminalreporter.write_line(

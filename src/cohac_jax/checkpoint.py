@@ -41,13 +41,30 @@ def _unpack(restored: PyTree, like: PyTree) -> PyTree:
     return jax.tree_util.tree_map(lambda r, x: x if x.size == 0 else r, restored, like)
 
 
+# Config fields added after runs existed, with their neutral value (the one that computes what the config did before
+# the field existed). A field at its neutral value is dropped before hashing, so adding a field does not change any
+# existing run's fingerprint (resumes and `cohac sweep --cpu`'s job keys stay valid). A new field goes here, with
+# the value that leaves every computation as it was; tests/test_fingerprint.py pins every preset's fingerprints.
+NEUTRAL_FIELDS: dict[tuple[str, str], Any] = {
+    ("env", "mode_table"): None,  # a named mode set: as before mode tables existed
+}
+
+
+def _same(a: Any, b: Any) -> bool:
+    """JSON values equal, a bool never equal to a number (False == 0 in Python)."""
+    return isinstance(a, bool) == isinstance(b, bool) and a == b
+
+
 def fingerprint(config_dict: dict) -> str:
-    """What must match for a checkpoint to be resumable: the config, except host-side slicing."""
+    """What must match for a checkpoint to be resumable: the config, except host-side slicing and fields added later
+    that sit at their neutral value (`NEUTRAL_FIELDS`)."""
     d = json.loads(json.dumps(config_dict, default=list))
     for host_side in ("chunk_episodes", "test_parallel"):  # how the protocol executes, not what it computes
         d.get("protocol", {}).pop(host_side, None)
-    if d.get("env", {}).get("mode_table", 0) is None:  # a named mode set: as before mode tables existed
-        d["env"].pop("mode_table")
+    for (section, name), value in NEUTRAL_FIELDS.items():
+        sec, value = d.get(section), json.loads(json.dumps(value, default=list))  # tuples as the dict holds them
+        if isinstance(sec, dict) and name in sec and _same(sec[name], value):
+            sec.pop(name)
     return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
 
 

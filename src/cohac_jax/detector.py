@@ -125,6 +125,12 @@ class DetectorConfig(_Base):
     cusum_settle_windows: int = 2
     # Floor on every per-dimension standard deviation (obs units).
     cusum_min_std: float = 1e-3
+    # The window step's spawn / switch test (kind "softmax"): "thesis" (a fresh candidate's in-sample window loss)
+    # or "action" (does the window's response to the action match a module's? `detector_action`; beyond the
+    # thesis). Both fields were added after runs existed: checkpoint.NEUTRAL_FIELDS keeps old fingerprints.
+    spawn_test: str = "thesis"
+    # "action": a module explains a window while its control-Jacobian mismatch rho (in [0, 1]) is below this.
+    action_rho: float = 0.5
 
     def __post_init__(self) -> None:
         if isinstance(self.hidden, list):
@@ -158,6 +164,10 @@ class DetectorConfig(_Base):
         _float(self, "cusum_drift", 0.0, 1e6)
         _int(self, "cusum_settle_windows", 0)
         _float(self, "cusum_min_std", 0.0, 1e6, lo_open=True)
+        _choice(self, "spawn_test", ("thesis", "action"))
+        _float(self, "action_rho", 0.0, 1.0, lo_open=True, hi_open=True)
+        if self.spawn_test == "action" and (self.persistent_buffer or self.kind != "softmax"):
+            _fail("DetectorConfig", "spawn_test", self.spawn_test, "'thesis' with persistent_buffer or kind != softmax")
 
     @property
     def spawn_cap(self) -> int:
@@ -442,6 +452,10 @@ class Detector:
         return jax.lax.cond(self.window_full(state), self._update, lambda s, k: s, state, key)
 
     def _update(self, state: DetectorState, key: Array) -> DetectorState:
+        if self.cfg.spawn_test == "action":  # beyond the thesis: the action-response test
+            from cohac_jax import detector_action
+
+            return detector_action.update(self, state, key)
         cfg, M, hp = self.cfg, self.cfg.max_modules, state.hp
         k_cand, k_active = jax.random.split(key)
         w = state.window

@@ -90,7 +90,8 @@ class Agent:
 def _running(agents: list[Agent]) -> tuple[str, str] | None:
     if all(a.done for a in agents):
         return None
-    return "running: " + "; ".join(a.progress() for a in agents if not a.done), "running"
+    done = [f"{a.name} {a.fmt()} (done)" for a in agents if a.done]  # what is known already, beside what runs
+    return "running: " + "; ".join([a.progress() for a in agents if not a.done] + done), "running"
 
 
 def _above(a: Agent, b: Agent) -> bool:

@@ -5,7 +5,8 @@ level-0 route.
     JAX_COMPILATION_CACHE_DIR=$(mktemp -d) python experiments/init_compile_probe.py --out runs/init_probe.json \
         [--programs hac,cohac,oracle,level16] [--options disable_expensive]
 
-Programs: the main job's `_init_runs` per agent (3 seeds), and `level16`: one level's `vmap(LevelNets.init)` over 3
+Programs: the main job's `_init_runs` per agent (3 seeds), `drawsN` / `lecunN` (N uniform / lecun-normal (64, 64)
+draws, each its own key: what a compile costs per draw), and `level16`: one level's `vmap(LevelNets.init)` over 3
 keys with hidden (16, 16) (session 8: 1 ulp apart at level 0). Each compiled in this process after
 `jax.clear_caches()` with the default options, then with each option set (`jax.stages.Lowered.compile(options)`);
 the outputs compared leaf by leaf with the default's. The init program runs once per job, so only its compile counts.
@@ -37,6 +38,12 @@ def programs(names: list[str]) -> dict:
     """name -> (jitted fn, args) to lower."""
     out = {}
     for name in names:
+        if name.startswith(("draws", "lecun")):  # N uniform / lecun-normal (64, 64) draws, each its own key
+            n = int(name[5:])
+            keys = jax.random.split(jax.random.PRNGKey(0), n)
+            draw = jax.random.uniform if name.startswith("draws") else jax.nn.initializers.lecun_normal()
+            out[name] = (jax.jit(lambda ks, n=n, draw=draw: [draw(ks[j], (64, 64)) for j in range(n)]), (keys,))
+            continue
         if name == "level16":
             from cohac_jax import hac_structure
             from cohac_jax.config import HacConfig
@@ -64,7 +71,7 @@ def main() -> None:
     rec: dict = {"device": bench._device(), "load_start": os.getloadavg()[0], "rows": []}
     for name, (fn, args) in programs(a.programs.split(",")).items():
         ref = None
-        for opt in ["default", *a.options.split(",")]:
+        for opt in ["default", *filter(None, a.options.split(","))]:
             jax.clear_caches()
             t = time.process_time()
             c = fn.lower(*args).compile(OPTIONS[opt] or None)

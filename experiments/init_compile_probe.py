@@ -6,10 +6,11 @@ level-0 route.
         [--programs hac,cohac,oracle,level16] [--options disable_expensive]
 
 Programs: the main job's `_init_runs` per agent (3 seeds), `drawsN` / `lecunN` (N uniform / lecun-normal (64, 64)
-draws, each its own key: what a compile costs per draw), and `level16`: one level's `vmap(LevelNets.init)` over 3
-keys with hidden (16, 16) (session 8: 1 ulp apart at level 0). Each compiled in this process after
-`jax.clear_caches()` with the default options, then with each option set (`jax.stages.Lowered.compile(options)`);
-the outputs compared leaf by leaf with the default's. The init program runs once per job, so only its compile counts.
+draws, each its own key: what a compile costs per draw; `v` in front: vmapped over 3 seeds' keys), and `level16`: one
+level's `vmap(LevelNets.init)` over 3 keys with hidden (16, 16) (session 8: 1 ulp apart at level 0). Each compiled in
+this process after `jax.clear_caches()` with the default options, then with each option set
+(`jax.stages.Lowered.compile(options)`); the outputs compared leaf by leaf with the default's. The init program runs
+once per job, so only its compile counts.
 """
 
 from __future__ import annotations
@@ -38,11 +39,14 @@ def programs(names: list[str]) -> dict:
     """name -> (jitted fn, args) to lower."""
     out = {}
     for name in names:
-        if name.startswith(("draws", "lecun")):  # N uniform / lecun-normal (64, 64) draws, each its own key
-            n = int(name[5:])
+        if name.lstrip("v").startswith(("draws", "lecun")):  # N uniform / lecun-normal (64, 64) draws, own keys
+            n = int(name.lstrip("v")[5:])
             keys = jax.random.split(jax.random.PRNGKey(0), n)
-            draw = jax.random.uniform if name.startswith("draws") else jax.nn.initializers.lecun_normal()
-            out[name] = (jax.jit(lambda ks, n=n, draw=draw: [draw(ks[j], (64, 64)) for j in range(n)]), (keys,))
+            draw = jax.random.uniform if "draws" in name else jax.nn.initializers.lecun_normal()
+            fn = lambda ks, n=n, draw=draw: [draw(ks[j], (64, 64)) for j in range(n)]
+            if name.startswith("v"):  # vmapped over 3 seeds' keys, as `_init_runs` is
+                fn, keys = jax.vmap(fn), jax.vmap(lambda k, n=n: jax.random.split(k, n))(jax.random.split(keys[0], 3))
+            out[name] = (jax.jit(fn), (keys,))
             continue
         if name == "level16":
             from cohac_jax import hac_structure

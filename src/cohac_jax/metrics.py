@@ -30,7 +30,10 @@ from collections.abc import Mapping
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy import optimize, stats
+
+# scipy.special, not scipy.stats or scipy.optimize at import: those two are about 40% of `import cohac_jax` (every
+# process of a grid, sweep or search pays it); the t quantile is scipy.stats.t.ppf's own kernel (stdtrit)
+from scipy import special
 
 __all__ = [
     "apply_mapping",
@@ -148,7 +151,9 @@ def match_modules(
     mapping = np.full(c.shape[0], -1, dtype=np.int64)
     if c.size == 0:
         return mapping
-    rows, cols = optimize.linear_sum_assignment(c, maximize=True)
+    from scipy.optimize import linear_sum_assignment
+
+    rows, cols = linear_sum_assignment(c, maximize=True)
     hit = c[rows, cols] > 0
     mapping[rows[hit]] = cols[hit]
     return mapping
@@ -359,7 +364,7 @@ def t_interval(
         mean = np.nansum(np.where(finite, a, 0.0), axis=0) / np.where(n > 0, n, np.nan)
         dev2 = np.where(finite, (a - mean) ** 2, 0.0).sum(axis=0)
         sd = np.sqrt(dev2 / np.where(n > 1, n - 1, np.nan))
-        tq = stats.t.ppf(0.5 + confidence / 2.0, np.where(n > 1, n - 1, np.nan))
+        tq = special.stdtrit(np.where(n > 1, n - 1, np.nan), 0.5 + confidence / 2.0)  # = stats.t.ppf, bit for bit
         half = tq * sd / np.sqrt(n)
     return _scalar(mean), _scalar(half)
 

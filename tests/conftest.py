@@ -100,10 +100,17 @@ def pytest_configure(config):
 SHARED_WORKER: tuple[tuple[str, ...], ...] = (
     # quick-smoke's cohac and hac, alone (2 runs) and as 2-setting populations (4 runs); search and CLI workers
     ("test_api", "test_search", "test_cli", "test_render", "test_cpu_sweep"),
-    # main-smoke's agents: test_agents trains them in-process, `cohac run --smoke`'s agent processes load them
-    ("test_agents", "test_main_job", "test_mode_table"),
-    # test_protocol's tiny runs
-    ("test_protocol", "test_sharding", "test_progress", "test_reliability"),
+    # main-smoke's agents: test_agents trains them in-process, `cohac run --smoke`'s agent processes load them;
+    # test_protocol's tiny runs (main-smoke's agents in other protocols) and the modules that reuse them
+    (
+        "test_agents",
+        "test_main_job",
+        "test_mode_table",
+        "test_protocol",
+        "test_sharding",
+        "test_progress",
+        "test_reliability",
+    ),
 )
 
 

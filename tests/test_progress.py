@@ -109,17 +109,15 @@ max_actions = 40
 switch_every = 3
 [hac]
 levels = 2
-horizon = 7
+horizon = 20
 hidden = [16]
-batch_size = 32
+batch_size = 16
 updates_per_episode = 2
-buffer_episodes = 3
+buffer_episodes = 4
 [detector]
 max_modules = 2
 known_modes = 2
-window = 15
-batch_size = 10
-warmup_windows = 1
+window = 20
 [protocol]
 episodes = 10
 test_every = 5

@@ -20,11 +20,14 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def tiny(agent="cohac", chunk=5, episodes=10, **proto):
+    """The main job's smoke agents (the shape-determining fields of `main-smoke`'s cohac, hac and oracle): their
+    initial states, 2-episode training chunks and test phases are programs test_agents compiled before, on this
+    worker (conftest.SHARED_WORKER)."""
     return ExperimentConfig(
         agent=agent,
         env=EnvConfig(modes="torque_sign", max_actions=40, switch_every=3),
-        hac=HacConfig(levels=2, horizon=7, hidden=(16,), batch_size=32, updates_per_episode=2, buffer_episodes=3),
-        detector=DetectorConfig(max_modules=2, known_modes=2, window=15, batch_size=10, warmup_windows=1),
+        hac=HacConfig(levels=2, horizon=20, hidden=(16,), batch_size=16, updates_per_episode=2, buffer_episodes=4),
+        detector=DetectorConfig(max_modules=2, known_modes=2, window=20),
         protocol=ProtocolConfig(
             episodes=episodes, test_every=5, test_episodes_per_mode=2, chunk_episodes=chunk, **proto
         ),
@@ -171,20 +174,22 @@ def test_experiment_config_validation():
     np.testing.assert_array_equal(protocol.training_modes(tiny()).shape, (2, 10))
 
 
-def _phase(cfg, parallel):
+def _phase(cfg, parallel, episodes):
     agent = protocol.build_agent(cfg)
-    state = protocol.init_state(agent, cfg)
+    # committed to the device as protocol.run's state is (an uncommitted one is another executable, compiled anew)
+    state = protocol.shard(protocol.init_state(agent, cfg), None)
     modes = protocol.training_modes(cfg)
-    # 5 episodes: tiny(chunk=5)'s training program (compiled by the chunk-size test)
-    state, _ = protocol.run_chunk(agent, cfg, state, protocol.Chunk("train", 0, 5), modes)
+    # a training program an earlier test compiled: tiny("hac", chunk=2)'s (the kill test), tiny(chunk=5)'s
+    # (the chunk-size test)
+    state, _ = protocol.run_chunk(agent, cfg, state, protocol.Chunk("train", 0, episodes), modes)
     m = protocol.test_phase(agent, cfg.env.modes, 2, 5, parallel, state, protocol.test_keys(cfg, 0))
     return {k: np.asarray(v) for k, v in m.items()}
 
 
 def test_parallel_test_episodes_equal_sequential_ones_without_a_detector():
     """A mode's test episodes are independent for a detector-free agent: side by side == one after another."""
-    cfg = tiny("hac").replace(env=EnvConfig(modes="torque_sign", max_actions=60, switch_every=3))
-    par, seq = _phase(cfg, True), _phase(cfg, False)
+    cfg = tiny("hac")
+    par, seq = _phase(cfg, True, 2), _phase(cfg, False, 2)
     assert par["success"].shape == (2, 5, 2)
     np.testing.assert_array_equal(par["length"], seq["length"])
     np.testing.assert_array_equal(par["success"], seq["success"])
@@ -194,7 +199,7 @@ def test_parallel_test_episodes_equal_sequential_ones_with_a_detector():
     """With a detector, every episode after a mode's first starts from the detector state the first leaves, in
     both executions: side by side == one after another."""
     cfg = tiny("cohac")
-    par, seq = _phase(cfg, True), _phase(cfg, False)
+    par, seq = _phase(cfg, True, 5), _phase(cfg, False, 5)
     assert par["usage"].shape == seq["usage"].shape == (2, 5, 2, 2)
     for k in ("length", "success", "usage"):
         np.testing.assert_array_equal(par[k], seq[k])

@@ -42,7 +42,34 @@ def test_fields_are_checked_and_fingerprint_neutral():
         DetectorConfig(action_rho=1.5)
     with pytest.raises(ConfigError, match="spawn_test"):
         DetectorConfig(spawn_test="action", persistent_buffer=True)
+    for bad in ([-1], [2, 2], [True], "2"):
+        with pytest.raises(ConfigError, match="action_rows"):
+            DetectorConfig(action_rows=bad)
+    with pytest.raises(ConfigError, match="action_rows"):
+        Detector(3, 1, DetectorConfig(action_rows=(3,)))  # a row the obs doesn't have
+    assert DetectorConfig(action_rows=[2]).action_rows == (2,)  # a TOML list
     d = DetectorConfig().to_dict()
-    old = {k: v for k, v in d.items() if k not in ("spawn_test", "action_rho")}
+    old = {k: v for k, v in d.items() if k not in ("spawn_test", "action_rho", "action_rows")}
     assert fingerprint({"detector": d}) == fingerprint({"detector": old})
     assert fingerprint({"detector": DetectorConfig(spawn_test="action").to_dict()}) != fingerprint({"detector": old})
+    assert fingerprint({"detector": DetectorConfig(action_rows=(2,)).to_dict()}) != fingerprint({"detector": old})
+
+
+def test_action_rows_read_only_the_named_rows():
+    """A module whose action response is right in row 2 (the pendulum's thdot) but wrong in row 0 (an artifact
+    row): all rows call it wrong, `action_rows = (2,)` calls it right; a wrong row 2 is wrong either way."""
+    rng = np.random.default_rng(0)
+    o, a = rng.normal(size=(400, 3)).astype(np.float32), rng.uniform(-2, 2, (400, 1)).astype(np.float32)
+    g = np.array([0.0, 0.0, 0.002], np.float32)  # the true response: row 2 only, small (a heavy pendulum)
+    n = o + a * g
+    rows = jnp.ones(400, bool)
+    right2 = np.concatenate([np.zeros((3, 3)), [[0.05, 0.0, 0.002]]])  # row 0 wrong (0.05), row 2 right
+    wrong2 = np.concatenate([np.zeros((3, 3)), [[0.0, 0.0, 0.1]]])  # row 2 50x too large (a light pendulum)
+    rho, k = {}, jnp.asarray(np.stack([right2, wrong2]), jnp.float32)
+    for read in ((), (2,)):
+        det = Detector(3, 1, DetectorConfig(action_rows=read))
+        p = det.init(jax.random.PRNGKey(0)).params
+        params = jax.tree_util.tree_map(lambda x: k if x.ndim == 3 else jnp.zeros_like(x), p)
+        rho[read], _ = map(np.asarray, control_mismatch(det, params, o, a, n, rows))
+    assert rho[()][0] > 0.9 and rho[(2,)][0] < 0.02
+    assert rho[()][1] > 0.9 and rho[(2,)][1] > 0.9

@@ -49,6 +49,7 @@ NEUTRAL_FIELDS: dict[tuple[str, str], Any] = {
     ("env", "mode_table"): None,  # a named mode set: as before mode tables existed
     ("detector", "spawn_test"): "thesis",  # the thesis's window test (detector_action: issue 15)
     ("detector", "action_rho"): 0.5,
+    ("detector", "action_rows"): (),  # every obs row (issue 15, session 9)
 }
 
 

@@ -131,10 +131,17 @@ class DetectorConfig(_Base):
     spawn_test: str = "thesis"
     # "action": a module explains a window while its control-Jacobian mismatch rho (in [0, 1]) is below this.
     action_rho: float = 0.5
+    # "action": the obs rows rho reads (() = all). The pendulum's (2,) = thdot: a torque moves the velocity within
+    # a step; a linear module's action coefficients in the cos/sin rows are artifacts of the state nonlinearity
+    # under a state-dependent policy and swamp the response of a 50 kg pendulum (docs/design.md). Added after runs
+    # existed: checkpoint.NEUTRAL_FIELDS keeps old fingerprints.
+    action_rows: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         if isinstance(self.hidden, list):
             object.__setattr__(self, "hidden", tuple(self.hidden))
+        if isinstance(self.action_rows, list):
+            object.__setattr__(self, "action_rows", tuple(self.action_rows))
         _int(self, "max_modules", 1, 64)
         km = self.known_modes
         if km is not None and (not isinstance(km, int) or isinstance(km, bool) or not 1 <= km <= self.max_modules):
@@ -166,6 +173,13 @@ class DetectorConfig(_Base):
         _float(self, "cusum_min_std", 0.0, 1e6, lo_open=True)
         _choice(self, "spawn_test", ("thesis", "action"))
         _float(self, "action_rho", 0.0, 1.0, lo_open=True, hi_open=True)
+        rows = self.action_rows
+        if not (
+            isinstance(rows, tuple)
+            and all(isinstance(r, int) and not isinstance(r, bool) and r >= 0 for r in rows)
+            and len(set(rows)) == len(rows)
+        ):
+            _fail("DetectorConfig", "action_rows", rows, "a tuple of distinct non-negative ints (obs rows; () = all)")
         if self.spawn_test == "action" and (self.persistent_buffer or self.kind != "softmax"):
             _fail("DetectorConfig", "spawn_test", self.spawn_test, "'thesis' with persistent_buffer or kind != softmax")
 
@@ -255,6 +269,10 @@ class Detector:
     obs_dim: int
     action_dim: int
     cfg: DetectorConfig = field(default_factory=DetectorConfig)
+
+    def __post_init__(self) -> None:
+        if self.cfg.action_rows and max(self.cfg.action_rows) >= self.obs_dim:
+            _fail("DetectorConfig", "action_rows", self.cfg.action_rows, f"obs rows below obs_dim = {self.obs_dim}")
 
     @property
     def net(self) -> MLP:
@@ -433,6 +451,17 @@ class Detector:
         (params, opt), _ = jax.lax.scan(step, (params, opt), xs)
         return params, opt
 
+    def _train_candidate(self, state: DetectorState, spawn: Array, cand: Array, p0: PyTree, sample, key: Array):
+        """If `spawn`: train `p0` (with a fresh Adam state o0) on `sample` into slot `cand` (else the slot keeps its
+        values). Returns (params, opt_state) with the slot set, o0 and the slot's (params, opt_state)."""
+        o0 = self.tx.init(p0)
+        pc, oc = jax.lax.cond(
+            spawn,
+            lambda: self._train(p0, o0, sample, key, state.window.count, state.hp),
+            lambda: (_slot(state.params, cand), _slot(state.opt_state, cand)),
+        )
+        return _set_slot(state.params, cand, pc), _set_slot(state.opt_state, cand, oc), o0, (pc, oc)
+
     def _sample_window(self, w: Window, key: Array):
         idx = jax.random.randint(key, (self.cfg.batch_size,), 0, jnp.maximum(w.count, 1))
         return w.obs[idx], w.action[idx], w.next_obs[idx]
@@ -468,14 +497,7 @@ class Detector:
         cand = jnp.argmin(state.live).astype(jnp.int32)  # first non-live slot (0 if none: then spawn is False)
         is_cand = (jnp.arange(M) == cand) & spawn
         p0 = _slot(state.init_params, cand)
-        o0 = self.tx.init(p0)
-        pc, oc = jax.lax.cond(
-            spawn,
-            lambda: self._train(p0, o0, sample_window, k_cand, w.count, hp),
-            lambda: (_slot(state.params, cand), _slot(state.opt_state, cand)),
-        )
-        params = _set_slot(state.params, cand, pc)
-        opt_state = _set_slot(state.opt_state, cand, oc)
+        params, opt_state, o0, (pc, oc) = self._train_candidate(state, spawn, cand, p0, sample_window, k_cand)
 
         # 2. live modules and candidate scored on the window's mean losses; switch rule (lines 18-26)
         losses = self.module_losses(params, w.obs, w.action, w.next_obs, hp)  # (M, n)

@@ -15,8 +15,12 @@ relative difference
 
     rho_i = ||B_i|| / (||G_i|| + ||G_i + B_i||)  in [0, 1]
 
-(Frobenius norms): 0 when the module's action response matches, 1 for a flipped torque sign (B = -2G), about
-0.96 between the pendulum's masses 1 and 50. Module i "explains" the window when rho_i < `action_rho`. Steps with
+(Frobenius norms, over the obs rows `action_rows`, all if empty): 0 when the module's action response matches,
+1 for a flipped torque sign (B = -2G), about 0.96 between the pendulum's masses 1 and 50. For the pendulum's
+masses read its thdot row only (`action_rows = [2]`, with `action_rho = 0.75`): a linear module's action
+coefficients in the cos / sin rows are artifacts of the state nonlinearity under a state-dependent policy and
+swamp a 50 kg pendulum's response (docs/design.md).
+Module i "explains" the window when rho_i < `action_rho`. Steps with
 little action variation give no evidence: the ridge shrinks B to 0 (rho to 0), so such windows never spawn.
 
 Decision at the window step (after warm-up; the per-step softmax rule of the thesis is unchanged): if the active
@@ -44,8 +48,9 @@ RIDGE = 1e-2  # ridge on each feature, relative to its mean square over the wind
 
 
 def control_mismatch(det: Detector, params, obs: Array, action: Array, next_obs: Array, rows: Array):
-    """rho_i (module docstring) of every slot on the window rows `rows`, shape (max_modules,), and each slot's
-    action block B_i, shape (max_modules, action_dim, obs_dim)."""
+    """rho_i (module docstring; on the obs rows `action_rows`, all if empty) of every slot on the window rows
+    `rows`, shape (max_modules,), and each slot's action block B_i (all obs rows), shape (max_modules, action_dim,
+    obs_dim)."""
     n = jnp.maximum(jnp.sum(rows), 1).astype(obs.dtype)
     m = rows.astype(obs.dtype)[:, None]
     X = jnp.concatenate([jnp.ones((obs.shape[0], 1), obs.dtype), obs, action], axis=1) * m  # (n, p)
@@ -54,6 +59,7 @@ def control_mismatch(det: Detector, params, obs: Array, action: Array, next_obs:
     lam = RIDGE * n * (jnp.sum(Xc * Xc, 0) / n + 1e-8)
     A = Xc.T @ Xc + jnp.diag(lam)
     ad = action.shape[1]
+    rows_read = list(det.cfg.action_rows)
 
     def one(p):
         pred = det.predict(p, obs, action)
@@ -63,7 +69,8 @@ def control_mismatch(det: Detector, params, obs: Array, action: Array, next_obs:
         B = beta[-ad:]  # (ad, d): the action block
         jac = jax.vmap(jax.jacfwd(lambda a, o: det.predict(p, o, a)), in_axes=(0, 0))(action, obs)  # (n, d, ad)
         G = jnp.sum(jnp.swapaxes(jac, 1, 2) * m[:, :, None], 0) / n  # (ad, d)
-        return jnp.linalg.norm(B) / (jnp.linalg.norm(G) + jnp.linalg.norm(G + B) + 1e-12), B
+        Br, Gr = (B, G) if not rows_read else (B[:, rows_read], G[:, rows_read])  # `action_rows`: the rows rho reads
+        return jnp.linalg.norm(Br) / (jnp.linalg.norm(Gr) + jnp.linalg.norm(Gr + Br) + 1e-12), B
 
     return jax.vmap(one)(params)
 
@@ -92,14 +99,7 @@ def update(det: Detector, state: DetectorState, key: Array) -> DetectorState:
     if not cfg.hidden:  # linear: its action rows take the window's action response at once (G + B), then train
         od = det.obs_dim
         p0 = jax.tree_util.tree_map(lambda x: x.at[od:].add(B[active]) if x.ndim == 2 else x, p0)
-    o0 = det.tx.init(p0)
-    pc, oc = jax.lax.cond(
-        spawn,
-        lambda: det._train(p0, o0, sample, k_cand, w.count, hp),
-        lambda: (_slot(state.params, cand), _slot(state.opt_state, cand)),
-    )
-    params = _set_slot(state.params, cand, pc)
-    opt_state = _set_slot(state.opt_state, cand, oc)
+    params, opt_state, _, _ = det._train_candidate(state, spawn, cand, p0, sample, k_cand)
     live = live | ((jnp.arange(M) == cand) & spawn)
     # the window's verdict replaces lambda (window_alpha = 1 in the thesis's reading): one-hot on the active module
     lam = jnp.where(new_active != active, (jnp.arange(M) == new_active).astype(jnp.float32), state.lam)

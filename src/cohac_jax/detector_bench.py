@@ -6,7 +6,8 @@ A *stream* is what a detector sees during training: primitive transitions (obs, 
 episode ends and the true mode, from a behaviour policy, in the protocol's shape (episodes of their real
 lengths, the mode changing every `switch_every` episodes, `blocks` mode blocks). Policies:
 
-  random    uniform random actions (every episode runs its whole budget);
+  random    uniform random actions (every episode runs its whole budget); the ant's are rolled out with
+            MuJoCo's C engine on the env's model (`ant_streams`);
   scripted  the pendulum's energy-shaping + PD controller (it knows the mode, like a trained CoHAC module),
             with HAC's level-0 exploration (Gaussian noise 0.1 x half range, a random action with prob 0.2);
   trained   rollouts of a trained agent's level stack from a results directory's newest checkpoint
@@ -124,6 +125,8 @@ class StreamSpec:
     def key(self) -> str:
         d = dataclasses.asdict(self)
         d.update(version=STREAM_VERSION, switch_every=self.episodes_per_block(), schedule=self.order)
+        if self.env == "ant_reacher" and self.policy == "random":
+            d["engine"] = "mujoco-c"  # `ant_streams` (the pendulum's keys are unchanged)
         if self.policy_dir:  # the policy is the newest checkpoint: name it by its config and step
             d["policy_dir"] = _policy_id(self.policy_dir)
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
@@ -317,6 +320,11 @@ def _generate(spec: StreamSpec, seeds: list[int]) -> list[dict[str, np.ndarray]]
         for s in seeds
     ]
     out = []
+    if spec.env == "ant_reacher" and spec.policy == "random":  # MuJoCo's C engine: MJX is slow on a CPU
+        from cohac_jax import ant_streams
+
+        env = make_env(spec.env, spec.max_actions)
+        return [ant_streams.rollouts(env, spec.modes, m, s) for s, m in zip(seeds, modes, strict=True)]
     if spec.policy in ("random", "scripted"):
         env = make_env(spec.env, spec.max_actions)
         table = env.mode_table(spec.modes)
@@ -381,8 +389,10 @@ def make_stream(
     path = lambda s: os.path.join(cache_dir, f"{spec.key()}_{s}.npz") if cache_dir else None
     have = {s: dict(np.load(path(s))) for s in seeds if cache_dir and os.path.exists(path(s))}
     missing = [s for s in seeds if s not in have]
-    if missing:
-        for s, d in zip(missing, _generate(spec, missing), strict=True):
+    # a trained policy's seeds run as one batch; the others seed by seed, each cached once done (resumable)
+    batches = [missing] if spec.policy == "trained" else [[s] for s in missing]
+    for batch in batches if missing else []:
+        for s, d in zip(batch, _generate(spec, batch), strict=True):
             have[s] = d
             if cache_dir:
                 os.makedirs(cache_dir, exist_ok=True)

@@ -98,8 +98,10 @@ def test_sweep_trains_a_shared_agent_once_collects_and_resumes(tmp_path, monkeyp
     (job,) = cpu_sweep.make_jobs()
     run_dir = out / "agents" / job.dirname
     assert os.path.realpath(out / "fig5_5-cpu" / "hac") == os.path.realpath(out / "other-cpu" / "hac") == str(run_dir)
-    for f in ("tests.csv", "train.csv", "windows.csv", "summary.json"):
-        assert (res_dir / "fig5_5" / "hac" / f).read_bytes() == (res_dir / "other" / "hac" / f).read_bytes()
+    for f in ("tests.csv", "train.csv", "windows.csv", "summary.json"):  # copied once, linked from the other use
+        assert (res_dir / "fig5_5" / "hac" / f).read_bytes() == (run_dir / f).read_bytes()
+        assert not (res_dir / "fig5_5" / "hac" / f).is_symlink()
+        assert os.readlink(res_dir / "other" / "hac" / f) == os.path.join("..", "..", "fig5_5", "hac", f)
     assert len(pd.read_csv(res_dir / "fig5_5" / "hac" / "train.csv")) == 4 * 2  # episodes x seeds
     assert (fig_dir / "fig5_5" / "fig_5_5.png").exists() and list((fig_dir / "other").glob("*.png"))
     (row,) = json.loads((out / "grid.json").read_text())["jobs"]

@@ -193,21 +193,40 @@ def _copy_atomic(src: str, dst: str) -> None:
     os.replace(tmp, dst)
 
 
+def _link_atomic(target: str, dst: str) -> None:
+    tmp = dst + ".tmp"
+    if os.path.lexists(tmp):
+        os.remove(tmp)
+    os.symlink(target, tmp)
+    os.replace(tmp, dst)
+
+
 def collect(jobs: list[Job], out: str, dest: str, figures: str | None = None) -> list[str]:
     """Copy every finished job's tables to `<dest>/<preset>/<label>/` (preset without the -cpu suffix), and draw
     the figures of every preset whose jobs have all finished into `<figures>/<preset>/`. Returns the presets
-    finished."""
+    finished.
+
+    A job that several presets share is copied once, into its first use's folder; the other uses get relative
+    symlinks to those files: the committed tree stays small enough to travel to a device with the wheels (issue
+    16: a shared cohac's tables were copied five times, 24 of the tree's 29 MB)."""
     from cohac_jax import plots
 
     done = [j for j in jobs if finished(os.path.join(out, "agents", j.dirname))]
     for j in done:
+        first = None
         for name, label in j.uses:
             pdir = os.path.join(dest, name.removesuffix(SUFFIX))
             os.makedirs(os.path.join(pdir, label), exist_ok=True)
             for f in COPIED:
                 src = os.path.join(out, "agents", j.dirname, f)
-                if os.path.exists(src):
-                    _copy_atomic(src, os.path.join(pdir, label, f))
+                if not os.path.exists(src):
+                    continue
+                dst = os.path.join(pdir, label, f)
+                if first is None:
+                    _copy_atomic(src, dst)
+                else:
+                    _link_atomic(os.path.relpath(os.path.join(first, f), os.path.dirname(dst)), dst)
+            first = first or os.path.join(pdir, label)
             _copy_atomic(os.path.join(out, name, "preset.json"), os.path.join(pdir, "preset.json"))
     done_uses = {u for j in done for u in j.uses}
     presets = dict.fromkeys(name for j in jobs for name, _ in j.uses)

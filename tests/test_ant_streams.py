@@ -1,11 +1,53 @@
 """The ant's benchmark streams (ant_streams.py): MuJoCo's C engine on the env's model, modes as the env applies them."""
 
+import dataclasses
+
 import mujoco
 import numpy as np
+import pytest
 
 from cohac_jax import ant_streams
 from cohac_jax.detector_bench import StreamSpec, make_stream
 from cohac_jax.envs import make_env
+
+
+def _loop_rollouts(env, modes, episode_modes, seed):
+    """The random stream step by step (session 9's generator): the reference the one-rollout episodes must equal."""
+    rng = np.random.default_rng(seed)
+    models = ant_streams.mode_models(env, modes)
+    a_lo, a_hi = np.asarray(env.action_space.low), np.asarray(env.action_space.high)
+    out = {k: [] for k in ("obs", "action", "next_obs", "end", "mode")}
+    for m in episode_modes:
+        model, sign = models[int(m)]
+        d = mujoco.MjData(model)
+        goal, qpos0 = ant_streams._start(env, rng)
+        d.qpos[:] = qpos0
+        mujoco.mj_forward(model, d)
+        o = np.r_[d.qpos, d.qvel].astype(np.float32)
+        for t in range(env.max_actions):
+            a = rng.uniform(a_lo, a_hi).astype(np.float32)
+            d.ctrl[:] = sign * np.clip(a, -1.0, 1.0)
+            for _ in range(env.frame_skip):
+                mujoco.mj_step(model, d)
+            o2 = np.r_[d.qpos, d.qvel].astype(np.float32)
+            hit = bool(np.all(np.abs(o2[:3] - goal) <= np.asarray(env.end_goal_thresholds)))
+            for k, v in zip(out, (o, a, o2, hit or t == env.max_actions - 1, int(m)), strict=True):
+                out[k].append(v)
+            o = o2
+            if hit:
+                break
+    return {k: np.asarray(v, np.int32 if k == "mode" else None) for k, v in out.items()}
+
+
+@pytest.mark.parametrize("thresholds", [None, (30.0, 30.0, 0.01), (30.0, 30.0, 30.0)])
+def test_random_stream_equals_the_step_loop_bit_for_bit(thresholds):
+    env = make_env("ant_reacher", 12)
+    if thresholds:  # goal hits mid-episode and at the first action: the cut and the generator's rewind
+        env = dataclasses.replace(env, end_goal_thresholds=thresholds)
+    d = ant_streams.rollouts(env, "torque_sign", np.array([0, 1, 1, 0]), seed=5)
+    ref = _loop_rollouts(env, "torque_sign", np.array([0, 1, 1, 0]), seed=5)
+    for k in ref:
+        assert d[k].dtype == ref[k].dtype and d[k].tobytes() == ref[k].tobytes(), k
 
 
 def test_ant_stream_is_the_env_model_with_the_modes_action_sign(tmp_path):
@@ -15,6 +57,15 @@ def test_ant_stream_is_the_env_model_with_the_modes_action_sign(tmp_path):
     np.testing.assert_array_equal(d["mode"], [1] * 6 + [0] * 6)
     np.testing.assert_array_equal(d["obs"][1:6], d["next_obs"][:5])  # consecutive steps of one episode
     # mode 1's first step = mode 0's model driven by the negated action, from the same start
+    _first_step_is_negated(env, d)
+    # the benchmark caches it like the pendulum's streams
+    spec = StreamSpec(env="ant_reacher", modes="torque_sign", policy="random", switch_every=1, blocks=2, max_actions=4)
+    s = make_stream(spec, [0], str(tmp_path))
+    assert s.obs.shape == (1, 8, 29) and list(s.mode[0]) == [0] * 4 + [1] * 4
+    np.testing.assert_array_equal(make_stream(spec, [0], str(tmp_path)).obs, s.obs)  # from the cache
+
+
+def _first_step_is_negated(env, d):
     model, (_, sign1) = env.mj_model, ant_streams.mode_models(env, "torque_sign")[1]
     np.testing.assert_array_equal(sign1, -np.ones(8))
     data = mujoco.MjData(model)
@@ -24,8 +75,23 @@ def test_ant_stream_is_the_env_model_with_the_modes_action_sign(tmp_path):
     for _ in range(env.frame_skip):
         mujoco.mj_step(model, data)
     np.testing.assert_allclose(np.r_[data.qpos, data.qvel], d["next_obs"][0], atol=1e-5)
-    # the benchmark caches it like the pendulum's streams
-    spec = StreamSpec(env="ant_reacher", modes="torque_sign", policy="random", switch_every=1, blocks=2, max_actions=4)
-    s = make_stream(spec, [0], str(tmp_path))
-    assert s.obs.shape == (1, 8, 29) and list(s.mode[0]) == [0] * 4 + [1] * 4
-    np.testing.assert_array_equal(make_stream(spec, [0], str(tmp_path)).obs, s.obs)  # from the cache
+
+
+def _progress(d):
+    """Per episode: metres of xy distance to the goal gained from its first to its last step."""
+    starts, ends = np.r_[0, np.flatnonzero(d["end"])[:-1] + 1], np.flatnonzero(d["end"])
+    dist = lambda o, g: np.linalg.norm(o[:2] - g[:2])
+    rows = zip(starts, ends, d["goal"], strict=True)
+    return np.array([dist(d["obs"][a], g) - dist(d["next_obs"][b], g) for a, b, g in rows])
+
+
+def test_scripted_ant_travels_to_its_goal_and_the_flipped_mode_undoes_it():
+    env = make_env("ant_reacher", 100)
+    d = ant_streams.rollouts(env, "torque_sign", np.array([1, 0, 0, 1]), seed=7, policy="scripted")
+    _first_step_is_negated(env, d)  # the mode's signs applied as AntReacher.step applies them
+    rand = _progress(ant_streams.rollouts(env, "torque_sign", np.array([0, 0]), seed=7))
+    prog = _progress(d)
+    # base mode: metres toward the goal in 100 actions (0.3 s each); random actions wander ~1 m
+    assert prog[1] > 4.0 and prog[2] > 4.0 and np.max(np.abs(rand)) < 2.0, (prog, rand)
+    # flipped mode: the same commands drive the joints the other way: no travel toward the goal
+    assert prog[0] < 2.0 and prog[3] < 2.0, prog

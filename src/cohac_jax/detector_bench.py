@@ -10,6 +10,8 @@ lengths, the mode changing every `switch_every` episodes, `blocks` mode blocks).
             MuJoCo's C engine on the env's model (`ant_streams`);
   scripted  the pendulum's energy-shaping + PD controller (it knows the mode, like a trained CoHAC module),
             with HAC's level-0 exploration (Gaussian noise 0.1 x half range, a random action with prob 0.2);
+            the ant's: a trot steered toward the goal, with the same exploration (`ant_streams.gait_action`;
+            it does not know the mode: a flipped mode turns its same commands into other motion);
   trained   rollouts of a trained agent's level stack from a results directory's newest checkpoint
             (`--policy DIR`), with its training exploration; the moduled level uses module min(mode, M - 1).
 
@@ -82,8 +84,6 @@ class StreamSpec:
         EnvConfig(name=self.env, modes=self.modes)  # validates env and mode set
         if self.policy not in POLICIES:
             _fail("StreamSpec", "policy", self.policy, f"one of {list(POLICIES)}")
-        if self.policy == "scripted" and self.env != "pendulum":
-            _fail("StreamSpec", "policy", self.policy, "random or trained for the ant (the script is the pendulum's)")
         if self.policy == "trained" and not self.policy_dir:
             _fail("StreamSpec", "policy_dir", self.policy_dir, "a results directory (--policy DIR) for 'trained'")
         if self.switch_every is not None:
@@ -127,6 +127,9 @@ class StreamSpec:
         d.update(version=STREAM_VERSION, switch_every=self.episodes_per_block(), schedule=self.order)
         if self.env == "ant_reacher" and self.policy == "random":
             d["engine"] = "mujoco-c"  # `ant_streams` (the pendulum's keys are unchanged)
+        if self.env == "ant_reacher" and self.policy == "scripted":
+            d["engine"] = "mujoco-c"
+            d["script"] = "trot-1"  # `ant_streams.gait_action`: rename when the gait changes
         if self.policy_dir:  # the policy is the newest checkpoint: name it by its config and step
             d["policy_dir"] = _policy_id(self.policy_dir)
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
@@ -320,11 +323,15 @@ def _generate(spec: StreamSpec, seeds: list[int]) -> list[dict[str, np.ndarray]]
         for s in seeds
     ]
     out = []
-    if spec.env == "ant_reacher" and spec.policy == "random":  # MuJoCo's C engine: MJX is slow on a CPU
+    if spec.env == "ant_reacher" and spec.policy != "trained":  # MuJoCo's C engine: MJX is slow on a CPU
         from cohac_jax import ant_streams
 
         env = make_env(spec.env, spec.max_actions)
-        return [ant_streams.rollouts(env, spec.modes, m, s) for s, m in zip(seeds, modes, strict=True)]
+        for s, m in zip(seeds, modes, strict=True):
+            d = ant_streams.rollouts(env, spec.modes, m, s, spec.policy)
+            d.pop("goal")  # not a stream field (the cache files keep their keys)
+            out.append(d)
+        return out
     if spec.policy in ("random", "scripted"):
         env = make_env(spec.env, spec.max_actions)
         table = env.mode_table(spec.modes)

@@ -95,3 +95,11 @@ def test_scripted_ant_travels_to_its_goal_and_the_flipped_mode_undoes_it():
     assert prog[1] > 4.0 and prog[2] > 4.0 and np.max(np.abs(rand)) < 2.0, (prog, rand)
     # flipped mode: the same commands drive the joints the other way: no travel toward the goal
     assert prog[0] < 2.0 and prog[3] < 2.0, prog
+
+
+def test_scripted_ant_stream_is_a_benchmark_stream(tmp_path):
+    spec = StreamSpec("ant_reacher", "torque_sign", "scripted", switch_every=1, blocks=2, max_actions=3)
+    s = make_stream(spec, [0], str(tmp_path))
+    assert s.obs.shape == (1, 6, 29) and list(s.mode[0]) == [0] * 3 + [1] * 3 and s.end[0].sum() == 2
+    assert spec.key() != dataclasses.replace(spec, policy="random").key()
+    assert sorted(np.load(tmp_path / f"{spec.key()}_0.npz").files) == ["action", "end", "mode", "next_obs", "obs"]

@@ -80,3 +80,35 @@ def test_cli_hlo_stats_prints_the_step_loop(tmp_path):
     assert len(steps) == 1 and rec["summary"]["step_body_ops"] == steps[0]["body_ops_inclusive"] > 10
     assert any(lp["trip_count"] == 100 for lp in rec["loops"])
     assert "one primitive step runs" in res.output and "steps/s" not in res.output
+
+
+def test_cli_bench_writes_records_with_the_documented_keys(tmp_path):
+    """After the test above: the same workload at 1 run and 1 episode is the chunk it compiled, so the timed
+    chunk loads it from the disk cache."""
+    import json
+
+    from typer.testing import CliRunner
+
+    from cohac_jax.cli import app
+
+    runner = CliRunner()
+    out = tmp_path / "bench.json"
+    res = runner.invoke(
+        app, ["bench", "--workload", "reference-pendulum", "--runs", "1", "--episodes", "1", "--json", str(out)]
+    )
+    assert res.exit_code == 0, res.output
+    records = json.loads(out.read_text())
+    assert [r["runs"] for r in records] == [1]
+    for r in records:
+        assert {
+            "runs",
+            "steps_per_s_per_run",
+            "steps_per_s_total",
+            "episodes_per_s",
+            "compile_s",
+            "update_share",
+            "device",
+        } <= set(r)
+        assert r["steps_per_s_total"] > 0 and 0 <= r["update_share"] <= 1
+    bad = runner.invoke(app, ["bench", "--workload", "cartpole"])
+    assert bad.exit_code == 2 and "allowed" in bad.output

@@ -67,29 +67,6 @@ def test_bad_input_is_a_clear_error_before_any_compile(args, message):
     assert res.exit_code == 2 and message in res.output, res.output
 
 
-def test_bench_writes_records_with_the_documented_keys(tmp_path):
-    out = tmp_path / "bench.json"
-    res = runner.invoke(
-        app, ["bench", "--workload", "reference-pendulum", "--runs", "2", "--episodes", "1", "--json", str(out)]
-    )
-    assert res.exit_code == 0, res.output
-    records = json.loads(out.read_text())
-    assert [r["runs"] for r in records] == [2]
-    for r in records:
-        assert {
-            "runs",
-            "steps_per_s_per_run",
-            "steps_per_s_total",
-            "episodes_per_s",
-            "compile_s",
-            "update_share",
-            "device",
-        } <= set(r)
-        assert r["steps_per_s_total"] > 0 and 0 <= r["update_share"] <= 1
-    bad = runner.invoke(app, ["bench", "--workload", "cartpole"])
-    assert bad.exit_code == 2 and "allowed" in bad.output
-
-
 def test_sweep_runs_presets_in_parallel_processes_and_draws_one_report(tmp_path):
     out = tmp_path / "sweep"
     res = runner.invoke(app, ["sweep", "--smoke", "--only", "quick", "--jobs", "2", "--out", str(out), "--no-progress"])

@@ -57,9 +57,10 @@ def test_cpu_presets_run_the_thesis_protocol_with_the_detector_spelled_out():
 
 
 def test_a_detector_free_run_does_not_read_the_detector_section():
+    # quick-smoke's hac as the preset has it (2 seeds): test_api's programs, compiled on this worker before
+    # (conftest.SHARED_WORKER), so the two runs below compile nothing
     cfg = presets.get("quick-smoke").runs[1][1]  # hac
-    assert cfg.agent == "hac"
-    cfg = cfg.replace(seeds=(0,), protocol=cfg.protocol.replace(episodes=3, test_every=3, chunk_episodes=3))
+    assert cfg.agent == "hac" and len(cfg.seeds) == 2
     other = cfg.replace(detector=cfg.detector.replace(max_modules=3, window=60, lr=0.1))
     assert cpu_sweep.job_key(cfg) == cpu_sweep.job_key(other)
     a, b = protocol.run(cfg, progress=False), protocol.run(other, progress=False)

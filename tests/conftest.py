@@ -104,6 +104,7 @@ SHARED_WORKER: tuple[tuple[str, ...], ...] = (
     # test_protocol's tiny runs (main-smoke's agents in other protocols) and the modules that reuse them
     (
         "test_agents",
+        "test_grid",  # its in-process runs: main-smoke's hac (test_agents')
         "test_main_job",
         "test_mode_table",
         "test_protocol",

@@ -1,7 +1,9 @@
 """`cohac grid`: jobs resolved once per distinct agent, trained side by side, tables per preset (issue 16).
 
 The end-to-end grid is tiny: fig5_3-smoke's hac and ddpg and fig5_5-smoke's hac (the same program as
-fig5_3's: its detector section is unused), 2 seeds, 4 episodes of 40 actions, two worker processes.
+fig5_3's: its detector section is unused), 2 seeds, 4 episodes of 40 actions, two worker processes. Its agents
+have main-smoke's shapes (2 levels, H = 20, 16 units), so the runs this module trains in its own process reuse
+test_agents' programs (the same worker: conftest.SHARED_WORKER).
 """
 
 from __future__ import annotations
@@ -24,6 +26,13 @@ TINY = (
     "protocol.test_episodes_per_mode=2",
     "env.max_actions=40",
     "env.switch_every=2",
+    # main-smoke's agent (test_agents' hac and ddpg)
+    "hac.levels=2",
+    "hac.horizon=20",
+    "hac.hidden=[16]",
+    "hac.batch_size=16",
+    "hac.updates_per_episode=2",
+    "hac.buffer_episodes=4",
 )
 SPEC = grid.Spec(("fig5_3-smoke", "fig5_5-smoke"), 2, None, TINY, ("hac", "ddpg"))
 

@@ -19,7 +19,7 @@ from cohac_jax.protocol import ExperimentConfig, ProtocolConfig
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def tiny(agent="cohac", chunk=5, episodes=10, **proto):
+def tiny(agent="cohac", chunk=5, episodes=10, test_every=5, **proto):
     """The main job's smoke agents (the shape-determining fields of `main-smoke`'s cohac, hac and oracle): their
     initial states, 2-episode training chunks and test phases are programs test_agents compiled before, on this
     worker (conftest.SHARED_WORKER)."""
@@ -29,7 +29,7 @@ def tiny(agent="cohac", chunk=5, episodes=10, **proto):
         hac=HacConfig(levels=2, horizon=20, hidden=(16,), batch_size=16, updates_per_episode=2, buffer_episodes=4),
         detector=DetectorConfig(max_modules=2, known_modes=2, window=20),
         protocol=ProtocolConfig(
-            episodes=episodes, test_every=5, test_episodes_per_mode=2, chunk_episodes=chunk, **proto
+            episodes=episodes, test_every=test_every, test_episodes_per_mode=2, chunk_episodes=chunk, **proto
         ),
         seeds=(0, 1),
     )
@@ -60,8 +60,10 @@ def test_training_modes_follow_the_schedule():
 
 
 def test_chunk_size_does_not_change_results():
-    one = protocol.run(tiny(chunk=1), progress=False)
-    five = protocol.run(tiny(chunk=5), progress=False)
+    # 2-episode chunks (cut at 2, 4, 6, 8) against 5-episode ones (cut at 5), one test phase at the end: the
+    # 2-episode chunk is main-smoke's (test_agents compiled it), the 5-episode one the tests below reuse
+    one = protocol.run(tiny(chunk=2, test_every=10), progress=False)
+    five = protocol.run(tiny(chunk=5, test_every=10), progress=False)
     for table in ("tests", "train", "windows"):
         a, b = one[table].drop(columns="chunk"), five[table].drop(columns="chunk")
         assert len(a) > 0

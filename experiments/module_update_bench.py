@@ -47,6 +47,15 @@ def old_learning(rev: str):
     return mod
 
 
+def random_rings(state):
+    """`state` (an AgentState of runs) with every ring full of random rows."""
+    bufs = []
+    for i, b in enumerate(state.buffers):
+        data = jax.tree_util.tree_map(lambda x, i=i: jax.random.normal(jax.random.PRNGKey(10 + i), x.shape), b.data)
+        bufs.append(b.replace(data=data, size=jnp.full_like(b.size, jax.tree_util.tree_leaves(b.data)[0].shape[2])))
+    return state.replace(buffers=tuple(bufs))
+
+
 def _differ(a, b) -> int:
     la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
     return sum(not np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb, strict=True))
@@ -93,12 +102,7 @@ def main() -> None:
     out = {"device": bench._device(), "agent": a.agent, "base": a.base, "load_start": os.getloadavg()[0], "rows": []}
 
     # learn alone, on full random rings
-    state = protocol.init_state(agent, cfg).agent
-    bufs = []
-    for i, b in enumerate(state.buffers):
-        data = jax.tree_util.tree_map(lambda x, i=i: jax.random.normal(jax.random.PRNGKey(10 + i), x.shape), b.data)
-        bufs.append(b.replace(data=data, size=jnp.full_like(b.size, jax.tree_util.tree_leaves(b.data)[0].shape[2])))
-    state = state.replace(buffers=tuple(bufs))
+    state = random_rings(protocol.init_state(agent, cfg).agent)
     runs = len(cfg.run_seeds)
     keys = jax.random.split(jax.random.PRNGKey(3), runs)
     forms = (("old", old), ("new", hac_learning))

@@ -1,6 +1,7 @@
 """The main job's configuration, measured over many seeds: one process per agent, then the table.
 
     python experiments/main_job_seeds.py train --preset main --seeds 10 --out runs/main10   # background it
+        [--set hac.batch_size=400 --set hac.updates_per_episode=25]   # a candidate setting, every agent
     python experiments/main_job_seeds.py table --out runs/main10 --md docs/results/main_job_seeds.md
 
 `train` starts `cohac train --preset P --agent A --seeds N` for every agent of the preset side by side (as
@@ -28,7 +29,7 @@ def _load() -> str:
     return open("/proc/loadavg").read().split()[0]
 
 
-def train(preset: str, seeds: int, out: str, resume: bool, nice: int) -> None:
+def train(preset: str, seeds: int, out: str, resume: bool, nice: int, overrides: list[str] = ()) -> None:
     p = presets.get(preset)
     labels = [lbl for lbl, _ in p.runs]
     os.makedirs(out, exist_ok=True)
@@ -36,6 +37,7 @@ def train(preset: str, seeds: int, out: str, resume: bool, nice: int) -> None:
     for lbl in labels:
         cmd = ["nice", "-n", str(nice), sys.executable, "-m", "cohac_jax.cli", "train", "--preset", preset]
         cmd += ["--agent", lbl, "--seeds", str(seeds), "--out", out, "--no-progress", *(["--resume"] if resume else [])]
+        cmd += [x for o in overrides for x in ("--set", o)]
         log = open(os.path.join(out, f"{lbl}.log"), "a")
         procs[lbl] = (subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT), time.time(), _load())
     timing = {}
@@ -108,12 +110,13 @@ def main() -> None:
     t.add_argument("--out", required=True)
     t.add_argument("--resume", action="store_true")
     t.add_argument("--nice", type=int, default=10)
+    t.add_argument("--set", action="append", default=[], help="SECTION.FIELD=VALUE for every agent (repeatable)")
     s = sub.add_parser("table")
     s.add_argument("--out", required=True)
     s.add_argument("--md", default=None)
     a = ap.parse_args()
     if a.cmd == "train":
-        train(a.preset, a.seeds, a.out, a.resume, a.nice)
+        train(a.preset, a.seeds, a.out, a.resume, a.nice, a.set)
     else:
         print(json.dumps(table(a.out, a.md), indent=1, default=str))
 

@@ -85,16 +85,22 @@ def _progress(d):
     return np.array([dist(d["obs"][a], g) - dist(d["next_obs"][b], g) for a, b, g in rows])
 
 
-def test_scripted_ant_travels_to_its_goal_and_the_flipped_mode_undoes_it():
+def test_scripted_ant_knows_its_mode_and_travels_to_its_goal_in_both():
     env = make_env("ant_reacher", 100)
     d = ant_streams.rollouts(env, "torque_sign", np.array([1, 0, 0, 1]), seed=7, policy="scripted")
-    _first_step_is_negated(env, d)  # the mode's signs applied as AntReacher.step applies them
+    _first_step_is_negated(env, d)  # the env's sign applied to the command, as AntReacher.step applies it
     rand = _progress(ant_streams.rollouts(env, "torque_sign", np.array([0, 0]), seed=7))
     prog = _progress(d)
-    # base mode: metres toward the goal in 100 actions (0.3 s each); random actions wander ~1 m
-    assert prog[1] > 4.0 and prog[2] > 4.0 and np.max(np.abs(rand)) < 2.0, (prog, rand)
-    # flipped mode: the same commands drive the joints the other way: no travel toward the goal
-    assert prog[0] < 2.0 and prog[3] < 2.0, prog
+    # metres toward the goal in at most 100 actions (0.3 s each), in both modes: the flipped mode's command is
+    # -1 x the gait, so its motors get the gait (a mode-blind gait gains < 2 m there); random actions wander ~1 m
+    assert np.all(prog > 4.0) and np.max(np.abs(rand)) < 2.0, (prog, rand)
+    # the command itself: the gait's regression coefficient in the actions is the mode's sign (~0.8 x it: one
+    # action in five is uniform), so a policy that ignores the mode fails here even if the env's sign is right
+    joints, starts = ant_streams._joint_index(env.mj_model), np.r_[0, np.flatnonzero(d["end"])[:-1] + 1]
+    for ep, (a, b) in enumerate(zip(starts, np.flatnonzero(d["end"]) + 1, strict=True)):
+        g = np.stack([ant_streams.gait_action(d["obs"][i], d["goal"][ep], i - a, joints) for i in range(a, b)])
+        coef = np.sum(g * d["action"][a:b]) / np.sum(g * g)
+        assert abs(coef - (-1.0 if d["mode"][a] else 1.0)) < 0.5, (ep, coef)
 
 
 def test_scripted_ant_stream_is_a_benchmark_stream(tmp_path):
@@ -102,4 +108,5 @@ def test_scripted_ant_stream_is_a_benchmark_stream(tmp_path):
     s = make_stream(spec, [0], str(tmp_path))
     assert s.obs.shape == (1, 6, 29) and list(s.mode[0]) == [0] * 3 + [1] * 3 and s.end[0].sum() == 2
     assert spec.key() != dataclasses.replace(spec, policy="random").key()
+    assert spec.key() != "9ac248e128114dff"  # session 10's mode-blind gait ("trot-1"): its cache files are not reused
     assert sorted(np.load(tmp_path / f"{spec.key()}_0.npz").files) == ["action", "end", "mode", "next_obs", "obs"]

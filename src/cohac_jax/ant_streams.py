@@ -19,9 +19,11 @@ Policies:
   scripted  `gait_action`: a trot (diagonal leg pairs half a period apart) whose hip sweeps push the torso
             toward the goal in the torso's frame, tracked by a P controller on the joint angles, with HAC's
             level-0 exploration (Gaussian noise 0.1 x half range; a uniform action with probability 0.2). The
-            controller does not know the mode: under a sign-flipped mode its same commands drive the joints
-            the other way (the P loop turns into positive feedback and the ant does not travel), which is what
-            the detector must see. It reaches most goals within a few hundred actions in the base mode.
+            controller knows its mode, as the pendulum's script does and as a trained per-mode CoHAC actor
+            would: its command is the mode's per-motor sign x the gait, so the motors receive the same torques
+            and the ant reaches its goal in every mode (within a few hundred actions); the modes differ only
+            in how the action moves the state, which is what the detector must see (session 11, the lead's
+            decision; session 10's mode-blind gait never ended a flipped-mode episode).
 No trained ant policy yet (it needs a trained ant HAC checkpoint: a GPU run).
 """
 
@@ -145,7 +147,8 @@ def _scripted_episode(env, model, data, sign, qpos0, goal, rng) -> tuple[np.ndar
     o = np.r_[data.qpos, data.qvel]
     obs, act, nxt = [], [], []
     for t in range(env.max_actions):
-        a = gait_action(o, goal, t, joints) + EXPLORE_NOISE * rng.normal(size=model.nu)
+        # mode-aware: the command is sign x gait, so the motors get the gait (AntReacher.step multiplies by sign)
+        a = sign * gait_action(o, goal, t, joints) + EXPLORE_NOISE * rng.normal(size=model.nu)
         if rng.uniform() < EXPLORE_RANDOM:
             a = rng.uniform(-1.0, 1.0, model.nu)
         a = np.clip(a, -1.0, 1.0).astype(np.float32)

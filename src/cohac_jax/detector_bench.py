@@ -11,7 +11,7 @@ lengths, the mode changing every `switch_every` episodes, `blocks` mode blocks).
   scripted  the pendulum's energy-shaping + PD controller (it knows the mode, like a trained CoHAC module),
             with HAC's level-0 exploration (Gaussian noise 0.1 x half range, a random action with prob 0.2);
             the ant's: a trot steered toward the goal, with the same exploration (`ant_streams.gait_action`;
-            it does not know the mode: a flipped mode turns its same commands into other motion);
+            it knows the mode: the command is the mode's sign x the gait, so it walks to its goal in every mode);
   trained   rollouts of a trained agent's level stack from a results directory's newest checkpoint
             (`--policy DIR`), with its training exploration; the moduled level uses module min(mode, M - 1).
 
@@ -129,7 +129,8 @@ class StreamSpec:
             d["engine"] = "mujoco-c"  # `ant_streams` (the pendulum's keys are unchanged)
         if self.env == "ant_reacher" and self.policy == "scripted":
             d["engine"] = "mujoco-c"
-            d["script"] = "trot-1"  # `ant_streams.gait_action`: rename when the gait changes
+            # `ant_streams.gait_action`: rename when the gait changes (trot-1: session 10's mode-blind gait)
+            d["script"] = "trot-2-mode-aware"
         if self.policy_dir:  # the policy is the newest checkpoint: name it by its config and step
             d["policy_dir"] = _policy_id(self.policy_dir)
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]

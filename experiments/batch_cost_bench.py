@@ -13,7 +13,6 @@ machine the absolute figures are inflated, the ratios are what to read.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
 import time
@@ -22,7 +21,7 @@ import jax
 import jax.numpy as jnp
 from module_update_bench import random_rings
 
-from cohac_jax import bench, hac_learning, presets, protocol
+from cohac_jax import bench, hac_learning, presets, protocol, results
 
 
 def _setup(agent_name: str, batch: int, updates: int, one_module: bool):
@@ -85,9 +84,7 @@ def main() -> None:
                 flush=True,
             )
     out["load_end"] = os.getloadavg()[0]
-    with open(a.out + ".tmp", "w") as f:
-        json.dump(out, f, indent=1)
-    os.replace(a.out + ".tmp", a.out)
+    results.atomic_write_json(a.out, out)
 
 
 if __name__ == "__main__":

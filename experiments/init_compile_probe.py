@@ -16,7 +16,6 @@ once per job, so only its compile counts.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import time
 
@@ -24,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cohac_jax import bench, presets
+from cohac_jax import bench, presets, results
 from cohac_jax import protocol as P
 
 OPTIONS = {
@@ -87,9 +86,7 @@ def main() -> None:
             print(row, flush=True)
             rec["rows"].append(row)
     rec["load_end"] = os.getloadavg()[0]
-    with open(a.out + ".tmp", "w") as f:
-        json.dump(rec, f, indent=1)
-    os.replace(a.out + ".tmp", a.out)
+    results.atomic_write_json(a.out, rec)
 
 
 if __name__ == "__main__":

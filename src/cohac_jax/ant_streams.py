@@ -108,12 +108,12 @@ def _random_episode(env, model, data, sign, qpos0, goal, rng) -> tuple[np.ndarra
     return np.concatenate([obs0[None], nxt[: n - 1]]), act[:n], nxt[:n]
 
 
-def _joint_index(model: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Per actuator: its joint's qpos index, qvel index, leg (0-3) and whether it is a hip."""
+def _joint_index(model: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per actuator: its joint's qpos index, leg (0-3) and whether it is a hip."""
     jnt = model.actuator_trnid[:, 0]
     names = [model.joint(j).name for j in jnt]
     leg = np.asarray([int(n.split("_")[-1]) - 1 for n in names])
-    return model.jnt_qposadr[jnt], model.jnt_dofadr[jnt], leg, np.asarray([n.startswith("hip") for n in names])
+    return model.jnt_qposadr[jnt], leg, np.asarray([n.startswith("hip") for n in names])
 
 
 def gait_action(obs: np.ndarray, goal: np.ndarray, t: int, joints: tuple) -> np.ndarray:
@@ -123,7 +123,7 @@ def gait_action(obs: np.ndarray, goal: np.ndarray, t: int, joints: tuple) -> np.
     a_k = A (d . t_k) along the leg's tangent t_k pushes the torso along d, the goal's direction in the torso's
     frame (the ant is X-shaped: every direction is a walking direction, no turning needed). Trot: legs 1 and 3
     half a period from legs 2 and 4; a leg's ankle bends less (lifts) in its swing half."""
-    qadr, dadr, leg, hip = joints
+    qadr, leg, hip = joints
     w, x, y, z = obs[3:7]
     yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
     g = goal[:2] - obs[:2]

@@ -104,3 +104,32 @@ def test_ant_frames_show_the_goal_markers():
     assert images.shape == (2, 120, 160, 3) and backend in render.GL_BACKENDS
     red = lambda im: int(np.sum((im[..., 0] > 150) & (im[..., 1] < 80) & (im[..., 2] < 80)))
     assert red(images[0]) > 5 and red(images[1]) == 0
+
+
+def test_trained_policy_stream_is_the_policys_episodes(trained, tmp_path):
+    """`cohac detector-bench --policy DIR`'s `trained` stream (issue 15): rollouts of the checkpoint's agent, each
+    transition the pendulum's physics under the mode it is labelled with, episodes back to back."""
+    from cohac_jax import detector_bench as B
+    from cohac_jax.envs import make_env
+
+    spec = B.StreamSpec(policy="trained", policy_dir=f"{trained}/cohac", switch_every=1, blocks=2)
+    s = B.make_stream(spec, [0, 1], str(tmp_path))
+    env = make_env("pendulum", 1000)
+    table = env.mode_table("torque_sign")
+    for j in range(2):
+        v = s.valid[j]
+        obs, act, nxt, end, mode = s.obs[j][v], s.action[j][v], s.next_obs[j][v], s.end[j][v], s.mode[j][v]
+        assert end.sum() == 2 and end[-1] and set(mode[: np.flatnonzero(end)[0] + 1]) == {0} and mode[-1] == 1
+        inside = ~end[:-1]  # consecutive steps of one episode chain
+        np.testing.assert_allclose(nxt[:-1][inside], obs[1:][inside], atol=1e-6)
+        state = jax.vmap(
+            lambda o: type(env.reset(mode_params(table, 0), jax.random.PRNGKey(0)))(jnp.arctan2(o[1], o[0]), o[2])
+        )(jnp.asarray(obs))
+        for m in (0, 1):  # the labelled mode's physics reproduces next_obs; the other mode's does not
+            p = mode_params(table, m)
+            pred = np.asarray(jax.vmap(lambda st, a, p=p: env.observe(env.step(p, st, a)))(state, jnp.asarray(act)))
+            err = np.abs(pred - nxt).max(1)
+            moved = np.abs(act[:, 0]) > 0.2
+            assert np.all(err[mode == m] < 1e-4), (j, m, err[mode == m].max())
+            assert np.median(err[(mode != m) & moved]) > 1e-4, (j, m)
+    assert not np.array_equal(s.action[0][:50], s.action[1][:50])  # seeds 0 and 1: different rollouts

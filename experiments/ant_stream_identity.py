@@ -18,7 +18,7 @@ cache = sys.argv[1] if len(sys.argv) > 1 else "/work/main/runs/detector_bench"
 spec = StreamSpec.parse("ant_reacher/torque_sign:random", switch_every=10)
 env = make_env("ant_reacher")
 for seed, n_ep in ((100, 2), (101, 11)):
-    # the benchmark's schedule (`detector_bench._generate`): 6 blocks of 10 episodes, cyclic
+    # the benchmark's schedule (`detector_streams._generate`): 6 blocks of 10 episodes, cyclic
     m = np.asarray(mode_schedule(jax.random.PRNGKey(seed + 7919), 60, 10, 2, "cyclic"))[:n_ep]
     d = ant_streams.rollouts(env, "torque_sign", m, seed)
     c = np.load(f"{cache}/{spec.key()}_{seed}.npz")

@@ -1,4 +1,4 @@
-"""The ant reacher's detector-benchmark streams, rolled out with MuJoCo's C engine (`detector_bench`).
+"""The ant reacher's detector-benchmark streams, rolled out with MuJoCo's C engine (`detector_streams`).
 
 Why C. MJX rollouts on a 2-core CPU cost minutes per thousand episodes' worth of steps; `mujoco.mj_step` on the
 same model (`ant_reacher.build_mj_model`: the MJCF the MJX env puts on the device) costs about 2 ms per action

@@ -40,6 +40,28 @@ def test_bad_input_names_the_field():
     assert B.parse_seeds("3-5") == (3, 4, 5)
 
 
+def test_stream_keys_name_the_cached_files():
+    """The stream cache's file names: the committed benchmark's streams keep their keys (cached streams are reused),
+    and the stream stage's names are the same objects from `detector_bench` as from `detector_streams`."""
+    from cohac_jax import detector_streams as DS
+
+    assert (B.StreamSpec, B.Stream, B.make_stream, B.load_policy) == (
+        DS.StreamSpec,
+        DS.Stream,
+        DS.make_stream,
+        DS.load_policy,
+    )
+    keys = {
+        "pendulum/torque_sign:random": (None, "a78cef26d08cf026"),
+        "pendulum/torque_sign:scripted": (None, "09cd9d857acc52ee"),
+        "pendulum/mass:scripted": (None, "86b18ec9514ffa7e"),
+        "ant_reacher/torque_sign:random": (10, "eb349eff87201652"),
+        "ant_reacher/torque_sign:scripted": (70, "a44853d851305760"),
+    }
+    for text, (switch_every, key) in keys.items():
+        assert DS.StreamSpec.parse(text, switch_every=switch_every).key() == key, text
+
+
 def test_tiny_benchmark_end_to_end(tmp_path):
     spec = B.StreamSpec(policy="scripted", switch_every=2, blocks=3, max_actions=100)
     tiny = DetectorConfig(window=50, batch_size=10, warmup_windows=2)

@@ -37,9 +37,45 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from scipy.optimize import linear_sum_assignment
 
-from cohac_jax import metrics as M
-from cohac_jax import results as R
-from cohac_jax.envs.mode_table import n_modes_of, resolve
+# every name plots.py defined stays reachable as `plots.X` (main_job, step_figure, experiments and tests use
+# some private ones); a module per family of figures holds the code
+from cohac_jax.plots.data import (  # noqa: F401
+    _ENV_NAMES,
+    ALIASES,
+    Results,
+    Source,
+    _as_results,
+    _col,
+    _env_of,
+    _env_title,
+    _episodes,
+    _find,
+    _groups,
+    _is_results_dir,
+    _max_length,
+    _mode_label,
+    _n_modes,
+    _Pick,
+    _switch_every,
+    _window_size,
+    discover,
+)
+from cohac_jax.plots.style import (  # noqa: F401
+    _PALETTE,
+    _PRED_COLOR,
+    _SPARE,
+    _TRUE_COLOR,
+    _WRONG_COLOR,
+    DISPLAY,
+    _band,
+    _color,
+    _display,
+    _finish,
+    _new,
+    _panel,
+    _plot_band,
+    _save,
+)
 
 log = logging.getLogger(__name__)
 
@@ -74,298 +110,6 @@ __all__ = [
     "train_length_over_training",
 ]
 
-# ----------------------------------------------------------------------------------------------
-# names, colours, column aliases
-
-# canonical column -> accepted spellings, first match wins
-ALIASES: dict[str, tuple[str, ...]] = {
-    "run": ("run", "seed"),
-    "episode": ("episode", "train_episode"),
-    "after_episodes": ("after_episodes", "after", "episodes"),
-    "mode": ("mode", "test_mode", "true_mode"),
-    "success": ("success", "success_rate"),
-    "mean_length": ("mean_length", "length", "test_length"),
-    "length": ("length", "steps", "episode_length"),
-    "true_mode": ("true_mode", "mode"),
-    "active_module": ("active_module", "module", "predicted_module"),
-    # windows.csv
-    "active": ("active", "active_module", "window_active", "last_window_active", "module"),
-    "loss": ("loss", "active_loss", "window_loss", "last_window_loss"),
-    "n_live": ("n_live", "live", "n_modules", "modules_live", "last_window_n_live"),
-    "spawned": ("spawned", "adopted", "last_window_spawned"),
-}
-
-DISPLAY: dict[str, str] = {
-    "cohac": "CoHAC",
-    "hac": "HAC",
-    "ddpg": "Adapted DDPG",
-    "flat_cohac": "Flat CoHAC",
-    "oracle": "Oracle (true mode)",
-    "onehot": "One-hot mode input",
-    "cohac_buffer": "CoHAC, persistent-buffer detector",
-    "cohac_linear": "Linear detector",
-    "cohac_mlp": "MLP detector",
-    "cohac_5modules": "CoHAC, 5 modules allowed",
-    "brax_sac": "Brax SAC",
-    "brax_ppo": "Brax PPO",
-}
-
-_PALETTE = {
-    "cohac": "tab:blue",
-    "hac": "tab:orange",
-    "ddpg": "tab:green",
-    "flat_cohac": "tab:red",
-    "oracle": "tab:purple",
-    "onehot": "tab:brown",
-    "cohac_buffer": "tab:pink",
-    "cohac_linear": "tab:blue",
-    "cohac_mlp": "tab:olive",
-    "cohac_5modules": "tab:cyan",
-    "brax_sac": "tab:gray",
-    "brax_ppo": "gold",
-}
-_SPARE = ["tab:gray", "tab:olive", "tab:cyan", "tab:pink", "tab:brown", "gold", "navy", "teal"]
-
-_TRUE_COLOR = "tab:blue"
-_PRED_COLOR = "tab:orange"
-_WRONG_COLOR = "tab:red"
-_ENV_NAMES = {"pendulum": "Pendulum", "ant_reacher": "Ant Reacher", "ant": "Ant Reacher"}
-
-
-def _col(df: pd.DataFrame | None, key: str) -> str | None:
-    """The column of `df` that holds canonical column `key` (see ALIASES), or None."""
-    if df is None or not len(df.columns):
-        return None
-    for name in ALIASES.get(key, (key,)):
-        if name in df.columns:
-            return name
-    return None
-
-
-def _color(label: str, i: int) -> str:
-    if label in _PALETTE:
-        return _PALETTE[label]
-    for k in sorted(_PALETTE, key=len, reverse=True):  # variant labels: cohac_foo -> cohac's colour
-        if label.startswith(k + "_"):
-            return _PALETTE[k]
-    return _SPARE[i % len(_SPARE)]
-
-
-def _display(label: str, names: Mapping[str, str] | None = None) -> str:
-    if names and label in names:
-        return names[label]
-    return DISPLAY.get(label, label)
-
-
-# ----------------------------------------------------------------------------------------------
-# loading
-
-Results = dict[str, Any]
-Source = str | os.PathLike | Mapping[str, Any]
-
-
-def _is_results_dir(path: str) -> bool:
-    return os.path.isfile(os.path.join(path, "config.json"))
-
-
-def _as_results(x: Any) -> Results | None:
-    """A loaded results dict from a path or a dict (loaded already); None (and a warning) on failure."""
-    if isinstance(x, Mapping) and ("tests" in x or "train" in x or "windows" in x):
-        out = {t: x.get(t) if isinstance(x.get(t), pd.DataFrame) else pd.DataFrame() for t in R.TABLES}
-        out["config"] = dict(x.get("config") or {})
-        out["summary"] = dict(x.get("summary") or {})
-        return out
-    if isinstance(x, pd.DataFrame):
-        return {"tests": x, "train": pd.DataFrame(), "windows": pd.DataFrame(), "config": {}, "summary": {}}
-    try:
-        return R.load(os.fspath(x))
-    except (OSError, ValueError, pd.errors.ParserError) as e:
-        log.warning("cannot load results from %s: %s", x, e)
-        return None
-
-
-def discover(preset: Source) -> dict[str, Any]:
-    """label -> results (path or loaded dict) of a preset: its subdirectories holding a config.json.
-
-    A results directory itself (config.json at its top) is returned as {its agent or dir name: path};
-    a mapping is returned as is (labels are its keys)."""
-    if isinstance(preset, Mapping):
-        return dict(preset)
-    path = os.fspath(preset)
-    if not os.path.isdir(path):
-        log.warning("preset directory not found: %s", path)
-        return {}
-    if _is_results_dir(path):
-        try:
-            with open(os.path.join(path, "config.json")) as f:
-                label = str(json.load(f).get("agent") or os.path.basename(os.path.normpath(path)))
-        except (OSError, ValueError):
-            label = os.path.basename(os.path.normpath(path))
-        return {label: path}
-    return {d: os.path.join(path, d) for d in sorted(os.listdir(path)) if _is_results_dir(os.path.join(path, d))}
-
-
-def _groups(preset: Source) -> dict[str, dict[str, Any]]:
-    """group -> {label -> results}: the preset's own agents as group '', plus each subdirectory that holds
-    agents one level down (e.g. `<preset>/pendulum/cohac_mlp/`)."""
-    out = {}
-    own = discover(preset)
-    if own:
-        out[""] = own
-    if not isinstance(preset, Mapping) and os.path.isdir(os.fspath(preset)):
-        root = os.fspath(preset)
-        for d in sorted(os.listdir(root)):
-            sub = os.path.join(root, d)
-            if os.path.isdir(sub) and not _is_results_dir(sub):
-                found = discover(sub)
-                if found:
-                    out[d] = found
-    return out
-
-
-class _Pick:
-    """The agents a figure wants, looked up in a preset by candidate labels; the missing ones are noted."""
-
-    def __init__(self, preset: Source, wanted: Sequence[tuple[str, Sequence[str]]], figure: str):
-        avail = discover(preset)
-        self.runs: dict[str, Results] = {}
-        self.missing: list[str] = []
-        for key, candidates in wanted:
-            got = None
-            for c in (key, *candidates):
-                if c in avail:
-                    got = _as_results(avail[c])
-                    if got is not None:
-                        break
-            if got is None:
-                self.missing.append(key)
-            else:
-                self.runs[key] = got
-        if self.missing:
-            log.warning(
-                "figure %s: skipping missing agent(s) %s (have: %s)",
-                figure,
-                ", ".join(self.missing),
-                ", ".join(avail) or "nothing",
-            )
-
-    def only(self, *keys: str) -> dict[str, Results]:
-        return {k: self.runs[k] for k in keys if k in self.runs}
-
-    def any_config(self) -> dict:
-        for r in self.runs.values():
-            if r.get("config"):
-                return r["config"]
-        return {}
-
-
-# ----------------------------------------------------------------------------------------------
-# config look-ups (tolerant: the resolved config's nesting may vary)
-
-
-def _find(cfg: Any, key: str) -> Any:
-    """Breadth-first search of nested dicts for `key`; None if absent."""
-    todo = [cfg]
-    while todo:
-        nxt = []
-        for d in todo:
-            if isinstance(d, Mapping):
-                if key in d:
-                    return d[key]
-                nxt.extend(v for v in d.values() if isinstance(v, Mapping))
-        todo = nxt
-    return None
-
-
-def _env_of(cfg: Mapping) -> Mapping:
-    env = cfg.get("env") if isinstance(cfg, Mapping) else None
-    return env if isinstance(env, Mapping) else {}
-
-
-def _switch_every(cfg: Mapping) -> int | None:
-    v = _env_of(cfg).get("switch_every", _find(cfg, "switch_every"))
-    return int(v) if isinstance(v, int | float) and v > 0 else None
-
-
-def _episodes(cfg: Mapping, res: Results | None = None) -> int | None:
-    proto = cfg.get("protocol") if isinstance(cfg, Mapping) else None
-    v = proto.get("episodes") if isinstance(proto, Mapping) else None
-    if v is None:
-        v = _find(cfg, "episodes")
-    if isinstance(v, int | float) and v > 0:
-        return int(v)
-    train = (res or {}).get("train")
-    ep = _col(train, "episode")
-    return int(train[ep].max()) + 1 if ep else None
-
-
-def _n_modes(cfg: Mapping, res: Results | None = None) -> int:
-    modes = _env_of(cfg).get("modes")
-    if isinstance(modes, Sequence) and not isinstance(modes, str):
-        return max(1, len(modes))
-    if isinstance(modes, str) and n_modes_of(_env_of(cfg)):  # a named set or a user's mode table
-        return n_modes_of(_env_of(cfg))
-    if isinstance(_find(cfg, "n_modes"), int):
-        return int(_find(cfg, "n_modes"))
-    n = 1
-    for t, key in (("tests", "mode"), ("train", "true_mode"), ("windows", "true_mode")):
-        df = (res or {}).get(t)
-        c = _col(df, key)
-        if c and len(df):
-            n = max(n, int(df[c].max()) + 1)
-    return n
-
-
-def _mode_label(cfg: Mapping, mode: int) -> str:
-    """'mode 2', or with a user's mode table 'mode 2 (length 1)': the parameters that tell the modes apart."""
-    env = _env_of(cfg)
-    if not isinstance(env.get("mode_table"), Mapping):
-        return f"mode {mode}"
-    try:
-        return f"mode {mode} ({resolve(str(env.get('name', 'pendulum')), env['mode_table']).describe(mode)})"
-    except (ValueError, IndexError):  # a table this version cannot read: the plain label
-        return f"mode {mode}"
-
-
-def _env_title(cfg: Mapping, n_modes: int | None = None) -> str:
-    name = _env_of(cfg).get("name")
-    txt = _ENV_NAMES.get(str(name), str(name)) if name else ""
-    if n_modes:
-        txt = f"{txt} ({n_modes} mode{'s' if n_modes != 1 else ''})".strip()
-    return txt
-
-
-def _window_size(cfg: Mapping) -> int | None:
-    det = cfg.get("detector") if isinstance(cfg, Mapping) else None
-    v = det.get("window") if isinstance(det, Mapping) else _find(cfg, "window")
-    return int(v) if isinstance(v, int | float) and not isinstance(v, bool) and v > 0 else None
-
-
-# ----------------------------------------------------------------------------------------------
-# statistics over runs
-
-
-def _band(per_run: pd.DataFrame, stat: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(center, low, high) over runs of a (x -> rows, run -> columns) table."""
-    x = per_run.to_numpy(dtype=np.float64).T  # runs x points
-    if stat == "iqm":
-        c, lo, hi = M.iqm_bootstrap(x, axis=0)
-        return np.atleast_1d(c), np.atleast_1d(lo), np.atleast_1d(hi)
-    mean, half = M.t_interval(x, axis=0)
-    mean, half = np.atleast_1d(mean), np.atleast_1d(half)
-    return mean, mean - half, mean + half
-
-
-def _plot_band(
-    ax: Axes, x, center, lo, hi, label: str, color: str, clip: tuple[float, float] | None = None, **kw
-) -> None:
-    ax.plot(x, center, label=label, color=color, lw=kw.pop("lw", 1.6), **kw)
-    if clip is not None:  # display only: a t-interval of rates can leave [0, 1]
-        lo, hi = np.clip(lo, *clip), np.clip(hi, *clip)
-    ok = np.isfinite(lo) & np.isfinite(hi)
-    if ok.any():
-        ax.fill_between(np.asarray(x)[ok], lo[ok], hi[ok], color=color, alpha=0.2, linewidth=0)
-
 
 def _test_curve(tests: pd.DataFrame, column: str, mode: int | None = None) -> pd.DataFrame | None:
     """(after_episodes x run) table of a tests.csv column, averaged over modes (or one mode)."""
@@ -381,18 +125,6 @@ def _test_curve(tests: pd.DataFrame, column: str, mode: int | None = None) -> pd
         if not len(df):
             return None
     return df.groupby([x, r])[v].mean().unstack(r).sort_index()
-
-
-def _max_length(res: Results) -> float:
-    """An episode's primitive-step ceiling (the action budget) from a run's config; inf where unknown."""
-    env = (res.get("config") or {}).get("env") or {}
-    if env.get("max_actions"):
-        return float(env["max_actions"])
-    if not env.get("name"):
-        return np.inf
-    from cohac_jax.envs import make_env
-
-    return float(make_env(env["name"]).max_actions)
 
 
 def _curves(
@@ -416,18 +148,6 @@ def _curves(
         _plot_band(ax, table.index.to_numpy(), c, lo, hi, _display(label, names), _color(label, i), clip=clip, **kw)
         drawn.append(label)
     return drawn
-
-
-def _finish(ax: Axes, drawn: Sequence[str], legend: bool = True, loc: str = "best") -> None:
-    ax.grid(alpha=0.3)
-    if drawn and legend:
-        ax.legend(loc=loc, fontsize="small", framealpha=0.8)
-    if not drawn:
-        ax.text(0.5, 0.5, "no data", transform=ax.transAxes, ha="center", va="center", color="gray")
-
-
-# ----------------------------------------------------------------------------------------------
-# building blocks
 
 
 def success_over_training(
@@ -801,35 +521,6 @@ def live_modules_over_training(
     return drawn
 
 
-# ----------------------------------------------------------------------------------------------
-# figure plumbing
-
-
-def _new(nrows: int = 1, ncols: int = 2, width: float = 5.6, height: float = 4.2) -> tuple[Figure, np.ndarray]:
-    fig = Figure(figsize=(width * ncols, height * nrows), dpi=110, layout="constrained")
-    FigureCanvasAgg(fig)
-    axes = fig.subplots(nrows, ncols, squeeze=False)
-    return fig, axes
-
-
-def _save(fig: Figure, out: str | os.PathLike, title: str, missing: Sequence[str] = ()) -> str:
-    if missing:
-        title = f"{title}\n[missing, skipped: {', '.join(missing)}]"
-    fig.suptitle(title, fontsize="large")
-    out = os.fspath(out)
-    if not os.path.splitext(out)[1]:
-        out += ".png"
-    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
-    tmp = os.path.join(os.path.dirname(os.path.abspath(out)), ".tmp-" + os.path.basename(out))
-    fig.savefig(tmp, format=os.path.splitext(out)[1][1:] or "png")
-    os.replace(tmp, out)
-    return out
-
-
-def _panel(ax: Axes, letter: str, text: str) -> None:
-    ax.set_title(f"({letter}) {text}", fontsize="medium")
-
-
 def _success_length(preset: Source, out, figure: str, title: str, wanted, names=None, stat: str = "mean") -> str:
     pick = _Pick(preset, wanted, figure)
     cfg = pick.any_config()
@@ -858,10 +549,6 @@ def _trace_figure(preset: Source, out, figure: str, title: str, agent_candidates
     return _save(
         fig, out, f"{title}: {_display(agent_candidates[0])}, {_env_title(cfg, _n_modes(cfg, res))}", pick.missing
     )
-
-
-# ----------------------------------------------------------------------------------------------
-# the thesis's figures
 
 
 def fig_5_3(preset: Source, out: str | os.PathLike, stat: str = "mean") -> str:

@@ -31,7 +31,6 @@ from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
-import pandas as pd
 from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
@@ -59,6 +58,11 @@ from cohac_jax.plots.data import (  # noqa: F401
     _window_size,
     discover,
 )
+from cohac_jax.plots.forgetting import (  # noqa: F401
+    fig_5_5,
+    mode_change_markers,
+    train_length_over_training,
+)
 from cohac_jax.plots.modes import (  # noqa: F401
     _match,
     _trace_figure,
@@ -85,6 +89,23 @@ from cohac_jax.plots.style import (  # noqa: F401
     _panel,
     _plot_band,
     _save,
+)
+from cohac_jax.plots.success import (  # noqa: F401
+    _BASELINES,
+    _VS_ORACLE,
+    _curves,
+    _fig_baselines,
+    _success_length,
+    _test_curve,
+    fig_5_3,
+    fig_5_4,
+    fig_5_6,
+    fig_5_8,
+    fig_5_9,
+    fig_5_14,
+    fig_generic,
+    length_over_training,
+    success_over_training,
 )
 
 log = logging.getLogger(__name__)
@@ -119,134 +140,6 @@ __all__ = [
     "trace_segments",
     "train_length_over_training",
 ]
-
-
-def _test_curve(tests: pd.DataFrame, column: str, mode: int | None = None) -> pd.DataFrame | None:
-    """(after_episodes x run) table of a tests.csv column, averaged over modes (or one mode)."""
-    x, r, v = _col(tests, "after_episodes"), _col(tests, "run"), _col(tests, column)
-    if tests is None or not len(tests) or not (x and r and v):
-        return None
-    df = tests
-    if mode is not None:
-        m = _col(tests, "mode")
-        if m is None:
-            return None
-        df = df[df[m] == mode]
-        if not len(df):
-            return None
-    return df.groupby([x, r])[v].mean().unstack(r).sort_index()
-
-
-def _curves(
-    ax: Axes,
-    results_by_label: Mapping[str, Any],
-    column: str,
-    mode: int | None,
-    stat: str,
-    names: Mapping[str, str] | None,
-    **kw,
-) -> list[str]:
-    drawn = []
-    for i, (label, res) in enumerate(results_by_label.items()):
-        res = _as_results(res)
-        table = None if res is None else _test_curve(res["tests"], column, mode)
-        if table is None:
-            log.warning("%s: no test phases with '%s'; skipped", label, column)
-            continue
-        c, lo, hi = _band(table, stat)
-        clip = (0.0, 1.0) if column == "success" else (0.0, _max_length(res))
-        _plot_band(ax, table.index.to_numpy(), c, lo, hi, _display(label, names), _color(label, i), clip=clip, **kw)
-        drawn.append(label)
-    return drawn
-
-
-def success_over_training(
-    ax: Axes,
-    results_by_label: Mapping[str, Any],
-    mode: int | None = None,
-    stat: str = "mean",
-    names: Mapping[str, str] | None = None,
-    legend: bool = True,
-    **kw,
-) -> list[str]:
-    """Test success rate per test phase over training episodes, one line + 95% band per label.
-
-    `results_by_label`: label -> results directory or loaded results. `mode`: one mode only (None:
-    the mean over modes). `stat`: 'mean' (t-interval band) or 'iqm' (bootstrap band). Returns the labels
-    drawn."""
-    drawn = _curves(ax, results_by_label, "success", mode, stat, names, **kw)
-    ax.set_xlabel("training episodes")
-    ax.set_ylabel("test success rate" + (f", mode {mode}" if mode is not None else ""))
-    ax.set_ylim(-0.03, 1.03)
-    _finish(ax, drawn, legend)
-    return drawn
-
-
-def length_over_training(
-    ax: Axes,
-    results_by_label: Mapping[str, Any],
-    mode: int | None = None,
-    stat: str = "mean",
-    names: Mapping[str, str] | None = None,
-    legend: bool = True,
-    **kw,
-) -> list[str]:
-    """Mean test episode length (primitive steps) per test phase over training episodes, with 95% band."""
-    drawn = _curves(ax, results_by_label, "mean_length", mode, stat, names, **kw)
-    ax.set_xlabel("training episodes")
-    ax.set_ylabel("test episode length (primitive steps)")
-    ax.set_ylim(bottom=0)
-    _finish(ax, drawn, legend)
-    return drawn
-
-
-def train_length_over_training(
-    ax: Axes,
-    results_by_label: Mapping[str, Any],
-    smooth: int = 1,
-    stat: str = "mean",
-    names: Mapping[str, str] | None = None,
-    legend: bool = True,
-) -> list[str]:
-    """Training-episode length per training episode (train.csv), mean over runs with 95% band; `smooth`
-    > 1 applies a centred rolling mean over that many episodes to each run first."""
-    drawn = []
-    for i, (label, res) in enumerate(results_by_label.items()):
-        res = _as_results(res)
-        train = None if res is None else res["train"]
-        e, r, n = _col(train, "episode"), _col(train, "run"), _col(train, "length")
-        if not (e and r and n) or not len(train):
-            log.warning("%s: no train.csv lengths; skipped", label)
-            continue
-        table = train.groupby([e, r])[n].mean().unstack(r).sort_index()
-        if smooth > 1:
-            table = table.rolling(smooth, center=True, min_periods=1).mean()
-        c, lo, hi = _band(table, stat)
-        clip = (0.0, _max_length(res))  # display only: a t-interval of few runs can leave the feasible range
-        _plot_band(ax, table.index.to_numpy(), c, lo, hi, _display(label, names), _color(label, i), clip=clip, lw=1.0)
-        drawn.append(label)
-    ax.set_xlabel("training episode")
-    ax.set_ylabel(
-        "training episode length (primitive steps)" + (f"\nrolling mean over {smooth} episodes" if smooth > 1 else "")
-    )
-    ax.set_ylim(bottom=0)
-    _finish(ax, drawn, legend)
-    return drawn
-
-
-def mode_change_markers(
-    ax: Axes, switch_every: int | None, episodes: int | None, label: str = "mode change", **kw
-) -> int:
-    """Dotted vertical lines at every mode change (multiples of `switch_every` below `episodes`).
-    Returns the number of lines drawn (0 when either argument is missing)."""
-    if not switch_every or not episodes:
-        return 0
-    xs = np.arange(switch_every, episodes, switch_every)
-    style = dict(color=_TRUE_COLOR, ls=":", lw=1.0, alpha=0.8)
-    style.update(kw)
-    for j, x in enumerate(xs):
-        ax.axvline(x, label=label if j == 0 else None, **style)
-    return len(xs)
 
 
 def _nice_bin(n: int, target_bins: int) -> int:
@@ -322,84 +215,6 @@ def live_modules_over_training(
     ax.yaxis.get_major_locator().set_params(integer=True)
     _finish(ax, drawn, legend)
     return drawn
-
-
-def _success_length(preset: Source, out, figure: str, title: str, wanted, names=None, stat: str = "mean") -> str:
-    pick = _Pick(preset, wanted, figure)
-    cfg = pick.any_config()
-    env = _env_title(cfg, _n_modes(cfg, next(iter(pick.runs.values()), None)) if pick.runs else None)
-    fig, axes = _new(1, 2)
-    success_over_training(axes[0, 0], pick.runs, stat=stat, names=names)
-    _panel(axes[0, 0], "a", "Success rate")
-    length_over_training(axes[0, 1], pick.runs, stat=stat, names=names)
-    _panel(axes[0, 1], "b", "Episodic length")
-    return _save(fig, out, f"{title}{': ' + env if env else ''}", pick.missing)
-
-
-_BASELINES = [("cohac", ()), ("hac", ()), ("ddpg", ()), ("flat_cohac", ())]
-_VS_ORACLE = [("cohac", ()), ("oracle", ())]
-
-
-def fig_5_3(preset: Source, out: str | os.PathLike, stat: str = "mean") -> str:
-    """Pendulum baselines: test success and episode length of cohac, hac, ddpg, flat_cohac."""
-    return _success_length(preset, out, "5.3", "Figure 5.3: baselines", _BASELINES, stat=stat)
-
-
-def fig_5_4(preset: Source, out: str | os.PathLike, stat: str = "mean") -> str:
-    """Ant Reacher baselines: test success and episode length of cohac, hac, ddpg, flat_cohac."""
-    return _success_length(preset, out, "5.4", "Figure 5.4: baselines", _BASELINES, stat=stat)
-
-
-def fig_5_5(preset: Source, out: str | os.PathLike, smooth: int = 10) -> str:
-    """HAC's training-episode length per episode with the mode changes marked (dotted lines)."""
-    pick = _Pick(preset, [("hac", ())], "5.5")
-    fig, axes = _new(1, 1, width=10.0, height=4.2)
-    ax = axes[0, 0]
-    drawn = train_length_over_training(ax, pick.runs, smooth=smooth, legend=False)
-    cfg = pick.any_config()
-    res = pick.runs.get("hac")
-    if drawn:
-        n = mode_change_markers(ax, _switch_every(cfg), _episodes(cfg, res))
-        if not n:  # no schedule in the config: mark where run 0's true mode changed
-            train = res["train"]
-            eps = global_steps(train, int(train[_col(train, "run")].min())) if _col(train, "run") else None
-            if eps is not None:
-                ch = eps["episode"].to_numpy()[1:][np.diff(eps["true_mode"].to_numpy()) != 0]
-                for j, x in enumerate(ch):
-                    ax.axvline(x, color=_TRUE_COLOR, ls=":", lw=1.0, label="mode change" if j == 0 else None)
-        ax.legend(loc="upper right", fontsize="small")
-    env = _env_title(cfg, _n_modes(cfg, res) if res else None)
-    return _save(fig, out, f"Figure 5.5: HAC training episode length{': ' + env if env else ''}", pick.missing)
-
-
-def fig_5_6(preset: Source, out: str | os.PathLike, stat: str = "mean") -> str:
-    """CoHAC vs the oracle (true mode instead of the detector), pendulum: success and length."""
-    return _success_length(preset, out, "5.6", "Figure 5.6: CoHAC vs perfect context detector", _VS_ORACLE, stat=stat)
-
-
-def fig_5_8(preset: Source, out: str | os.PathLike, stat: str = "mean") -> str:
-    """CoHAC vs the oracle, Ant Reacher: success and length."""
-    return _success_length(preset, out, "5.8", "Figure 5.8: CoHAC vs perfect context detector", _VS_ORACLE, stat=stat)
-
-
-def fig_5_9(preset: Source, out: str | os.PathLike, stat: str = "mean") -> str:
-    """3-mode pendulum, cohac vs oracle: success overall and episode length (top), success per mode (bottom)."""
-    pick = _Pick(preset, _VS_ORACLE, "5.9")
-    cfg = pick.any_config()
-    n = max([_n_modes(r["config"] or cfg, r) for r in pick.runs.values()] or [_n_modes(cfg)])
-    fig = Figure(figsize=(max(11.2, 4.0 * n), 8.4), dpi=110, layout="constrained")
-    FigureCanvasAgg(fig)
-    top, bottom = fig.subfigures(2, 1)
-    a = top.subplots(1, 2)
-    success_over_training(a[0], pick.runs, stat=stat)
-    _panel(a[0], "a", "Success rate, all modes")
-    length_over_training(a[1], pick.runs, stat=stat)
-    _panel(a[1], "b", "Episodic length")
-    b = np.atleast_1d(bottom.subplots(1, n, sharey=True))
-    for m in range(n):
-        success_over_training(b[m], pick.runs, mode=m, stat=stat, legend=m == 0)
-        _panel(b[m], chr(ord("c") + m), f"Success rate in {_mode_label(cfg, m)}")
-    return _save(fig, out, f"Figure 5.9: CoHAC vs perfect context detector: {_env_title(cfg, n)}", pick.missing)
 
 
 _UNKNOWN = ("cohac_5modules", "cohac_unknown", "cohac_unknown_modes", "cohac")
@@ -504,34 +319,6 @@ def fig_5_13(preset: Source, out: str | os.PathLike, run: int = 0, stat: str = "
     return _save(
         fig, out, f"Figure 5.13: persistent-buffer detector: {_env_title(cfg, _n_modes(cfg, res))}", pick.missing
     )
-
-
-def fig_5_14(preset: Source, out: str | os.PathLike, stat: str = "mean") -> str:
-    """One actor-critic per mode (the oracle) vs one actor-critic with a one-hot mode input; both see the
-    true mode."""
-    names = {"oracle": "One actor-critic per mode", "onehot": "One actor-critic, one-hot mode input"}
-    return _success_length(
-        preset,
-        out,
-        "5.14",
-        "Figure 5.14: per-mode vs one-hot actor-critics",
-        [("oracle", ()), ("onehot", ())],
-        names=names,
-        stat=stat,
-    )
-
-
-def fig_generic(preset: Source, out: str | os.PathLike, stat: str = "mean") -> str:
-    """Test success and episode length of every agent the preset holds."""
-    found = discover(preset)
-    return _success_length(found, out, "generic", "Test success and length", [(k, ()) for k in found], stat=stat)
-
-
-def _fig_baselines(preset: Source, out: str | os.PathLike, stat: str = "mean") -> str:
-    """Success over env steps (issue 18's baselines preset): `step_figure.fig_baselines`."""
-    from cohac_jax.step_figure import fig_baselines
-
-    return fig_baselines(preset, out, stat)
 
 
 FIGURES: dict[str, Callable[..., str]] = {

@@ -1,0 +1,200 @@
+"""The detector's own figures (5.11, 5.12, 5.13): the active module's window loss and the number of live
+modules over training (windows.csv), next to success and a mode trace."""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+from matplotlib.axes import Axes
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+from cohac_jax.plots.data import Source, _as_results, _col, _env_title, _find, _groups, _n_modes, _Pick
+from cohac_jax.plots.modes import mode_trace
+from cohac_jax.plots.style import _band, _color, _display, _finish, _panel, _plot_band, _save
+from cohac_jax.plots.success import success_over_training
+
+log = logging.getLogger(__package__)  # the package's logger: warnings read `cohac_jax.plots` as before the split
+
+
+def _nice_bin(n: int, target_bins: int) -> int:
+    """The smallest of 1, 2, 5, 10, 20, 25, 50, 100, ... episodes giving at most `target_bins` bins of n."""
+    for base in (1, 10, 100, 1000, 10_000):
+        for m in (1, 2, 2.5, 5):
+            b = int(m * base)
+            if b >= 1 and b == m * base and n / b <= target_bins:
+                return b
+    return max(1, n // target_bins)
+
+
+def _per_episode_window_stat(results_by_label: Mapping[str, Any], key: str, bin_episodes: int | None):
+    for i, (label, res) in enumerate(results_by_label.items()):
+        res = _as_results(res)
+        w = None if res is None else res["windows"]
+        e, r, v = _col(w, "episode"), _col(w, "run"), _col(w, key)
+        if not (e and r and v) or not len(w):
+            log.warning("%s: no windows.csv '%s' column; skipped", label, key)
+            continue
+        b = bin_episodes or _nice_bin(int(w[e].max()) + 1, 60)
+        x = (w[e] // b) * b + (b - 1) / 2.0
+        table = w.assign(_x=x).groupby(["_x", r])[v].mean().unstack(r).sort_index()
+        yield i, label, table, b
+
+
+def module_loss(
+    ax: Axes,
+    results_by_label: Mapping[str, Any],
+    bin_episodes: int | None = None,
+    stat: str = "mean",
+    names: Mapping[str, str] | None = None,
+    logy: bool = True,
+    legend: bool = True,
+) -> list[str]:
+    """The active module's window loss (windows.csv) over training: per run the mean over the windows of
+    `bin_episodes` consecutive episodes (default: about 60 bins), then mean over runs with 95% band."""
+    drawn, b, centers = [], None, []
+    for i, label, table, bins in _per_episode_window_stat(results_by_label, "loss", bin_episodes):
+        b = bins
+        c, lo, hi = _band(table, stat)
+        _plot_band(
+            ax, table.index.to_numpy(), c, lo, hi, _display(label, names), _color(label, i), clip=(0.0, np.inf)
+        )  # a Huber loss is >= 0
+        drawn.append(label)
+        centers.append(c[np.isfinite(c)])
+    ax.set_xlabel("training episode")
+    ax.set_ylabel("active module's window loss" + (f"\nmean over {b}-episode bins" if b and b > 1 else ""))
+    c = np.concatenate(centers) if centers else np.zeros(0)
+    if logy and c.size and c.min() > 0 and c.max() / c.min() > 10:  # log only where it spans a decade
+        ax.set_yscale("log")
+        ax.set_ylim(bottom=c.min() / 3)
+    _finish(ax, drawn, legend)
+    return drawn
+
+
+def live_modules_over_training(
+    ax: Axes,
+    results_by_label: Mapping[str, Any],
+    bin_episodes: int | None = None,
+    names: Mapping[str, str] | None = None,
+    legend: bool = True,
+) -> list[str]:
+    """Number of live detector modules (windows.csv n_live) over training, mean over runs with 95% band."""
+    drawn = []
+    for i, label, table, _ in _per_episode_window_stat(results_by_label, "n_live", bin_episodes):
+        c, lo, hi = _band(table, "mean")
+        _plot_band(ax, table.index.to_numpy(), c, lo, hi, _display(label, names), _color(label, i))
+        drawn.append(label)
+    ax.set_xlabel("training episode")
+    ax.set_ylabel("live detector modules")
+    ax.set_ylim(bottom=0)
+    ax.yaxis.get_major_locator().set_params(integer=True)
+    _finish(ax, drawn, legend)
+    return drawn
+
+
+_UNKNOWN = ("cohac_5modules", "cohac_unknown", "cohac_unknown_modes", "cohac")
+
+
+def fig_5_11(preset: Source, out: str | os.PathLike, run: int = 0, stat: str = "mean") -> str:
+    """Unknown number of modes (more modules allowed than modes): success vs the oracle, a mode trace of one
+    run and, when windows.csv has it, the number of live modules."""
+    pick = _Pick(preset, [(_UNKNOWN[0], _UNKNOWN[1:]), ("oracle", ())], "5.11")
+    names = {_UNKNOWN[0]: "CoHAC, number of modes unknown"}
+    res = pick.runs.get(_UNKNOWN[0])
+    has_live = res is not None and bool(_col(res["windows"], "n_live")) and len(res["windows"]) > 0
+    fig = Figure(figsize=(16.5 if has_live else 12.5, 4.4), dpi=110, layout="constrained")
+    FigureCanvasAgg(fig)
+    widths = [1.0, 1.6] + ([0.9] if has_live else [])
+    axes = fig.subplots(1, len(widths), gridspec_kw={"width_ratios": widths})
+    success_over_training(axes[0], pick.runs, stat=stat, names=names)
+    _panel(axes[0], "a", "Success rate")
+    cfg = pick.any_config()
+    if res is not None:
+        info = mode_trace(axes[1], res, run=run, n_modes=_n_modes(res["config"], res), title=False)
+        _panel(axes[1], "b", f"Predicted vs true mode, run {run} (accuracy {100 * info['accuracy']:.1f}%)")
+    else:
+        _finish(axes[1], [])
+        _panel(axes[1], "b", "Predicted vs true mode")
+    if has_live:
+        live_modules_over_training(axes[2], {_UNKNOWN[0]: res}, names=names, legend=False)
+        mm = _find(res["config"], "max_modules")
+        if isinstance(mm, int):
+            axes[2].axhline(mm, color="gray", ls="--", lw=1, label=f"allowed ({mm})")
+            axes[2].set_ylim(0, max(mm, axes[2].get_ylim()[1]) + 0.5)
+            axes[2].legend(loc="lower right", fontsize="small")
+        _panel(axes[2], "c", "Live modules")
+    return _save(fig, out, f"Figure 5.11: unknown number of modes: {_env_title(cfg, _n_modes(cfg, res))}", pick.missing)
+
+
+_LINEAR = ("cohac_linear", ("linear", "cohac"))
+_MLP = ("cohac_mlp", ("mlp", "cohac_nonlinear"))
+
+
+def fig_5_12(preset: Source, out: str | os.PathLike, run: int = 0) -> str:
+    """Linear vs MLP detector: the active module's window loss per environment, and a mode trace of one MLP
+    run. The preset holds cohac_linear / cohac_mlp directly, or one subdirectory per environment."""
+    groups = _groups(preset) or {"": {}}
+    panels = []
+    missing: list[str] = []
+    for g, found in groups.items():
+        pick = _Pick(found, [_LINEAR, _MLP], f"5.12{'/' + g if g else ''}")
+        missing += [f"{g}/{m}" if g else m for m in pick.missing]
+        if pick.runs:
+            panels.append((g, pick))
+    if not panels:
+        panels = [("", _Pick({}, [], "5.12"))]
+    ncols = len(panels) + 1
+    fig = Figure(figsize=(5.2 * ncols + 1.5, 4.4), dpi=110, layout="constrained")
+    FigureCanvasAgg(fig)
+    widths = [1.0] * len(panels)
+    widths.insert(1, 1.5)
+    axes = fig.subplots(1, ncols, gridspec_kw={"width_ratios": widths})
+    names = {"cohac_linear": "Linear predictor", "cohac_mlp": "MLP predictor (3 x 128)"}
+    loss_axes = [axes[0]] + list(axes[2:])
+    letters = iter("acdefgh")
+    for ax, (g, pick) in zip(loss_axes, panels, strict=True):
+        module_loss(ax, pick.runs, names=names)
+        cfg = pick.any_config()
+        _panel(ax, next(letters), f"Active module loss: {_env_title(cfg) or g or 'env'}")
+    mlp = next(((g, p) for g, p in panels if "cohac_mlp" in p.runs), None)
+    if mlp is not None:
+        res = mlp[1].runs["cohac_mlp"]
+        info = mode_trace(axes[1], res, run=run, n_modes=_n_modes(res["config"], res), title=False)
+        _panel(
+            axes[1],
+            "b",
+            f"MLP detector, run {run}: {_env_title(res['config'])} (accuracy {100 * info['accuracy']:.1f}%)",
+        )
+    else:
+        _finish(axes[1], [])
+        _panel(axes[1], "b", "MLP detector trace")
+    return _save(fig, out, "Figure 5.12: linear vs MLP next-state predictor", missing)
+
+
+def fig_5_13(preset: Source, out: str | os.PathLike, run: int = 0, stat: str = "mean") -> str:
+    """Persistent-buffer detector vs the chosen one: success, active-module loss, and a trace of the buffer
+    variant."""
+    pick = _Pick(preset, [("cohac", ()), ("cohac_buffer", ("buffer",))], "5.13")
+    fig = Figure(figsize=(17.0, 4.4), dpi=110, layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(1, 3, gridspec_kw={"width_ratios": [1.0, 1.0, 1.5]})
+    names = {"cohac": "CoHAC (window-only detector)", "cohac_buffer": "Persistent-buffer detector"}
+    success_over_training(axes[0], pick.runs, stat=stat, names=names)
+    _panel(axes[0], "a", "Success rate")
+    module_loss(axes[1], pick.runs, names=names)
+    _panel(axes[1], "b", "Active module loss")
+    res = pick.runs.get("cohac_buffer")
+    if res is not None:
+        info = mode_trace(axes[2], res, run=run, n_modes=_n_modes(res["config"], res), title=False)
+        _panel(axes[2], "c", f"Persistent-buffer detector, run {run} (accuracy {100 * info['accuracy']:.1f}%)")
+    else:
+        _finish(axes[2], [])
+        _panel(axes[2], "c", "Persistent-buffer detector trace")
+    cfg = pick.any_config()
+    return _save(
+        fig, out, f"Figure 5.13: persistent-buffer detector: {_env_title(cfg, _n_modes(cfg, res))}", pick.missing
+    )

@@ -43,8 +43,8 @@ import os
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
-# every name plots.py defined stays reachable as `plots.X` (main_job, step_figure, experiments and tests use
-# some private ones); a module per family of figures holds the code
+# every name the former single-file plots.py defined stays reachable as `plots.X` (main_job, step_figure,
+# experiments and tests use some private ones); a module per family of figures holds the code
 from cohac_jax.plots.data import (  # noqa: F401
     _ENV_NAMES,
     ALIASES,

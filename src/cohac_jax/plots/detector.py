@@ -13,7 +13,7 @@ from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from cohac_jax.plots.data import Source, _as_results, _col, _env_title, _find, _groups, _n_modes, _Pick
+from cohac_jax.plots.data import Results, Source, _as_results, _col, _env_title, _find, _groups, _n_modes, _Pick
 from cohac_jax.plots.modes import mode_trace
 from cohac_jax.plots.style import _band, _color, _display, _finish, _panel, _plot_band, _save
 from cohac_jax.plots.success import success_over_training
@@ -96,6 +96,18 @@ def live_modules_over_training(
     return drawn
 
 
+def _trace_panel(ax: Axes, res: Results | None, run: int, letter: str, title: str, empty: str) -> None:
+    """Panel `letter`: one run's mode trace, titled `title` (format fields: run, env) and its accuracy; where the
+    agent is missing, an empty panel titled `empty`."""
+    if res is None:
+        _finish(ax, [])
+        _panel(ax, letter, empty)
+        return
+    info = mode_trace(ax, res, run=run, n_modes=_n_modes(res["config"], res), title=False)
+    text = title.format(run=run, env=_env_title(res["config"]))
+    _panel(ax, letter, f"{text} (accuracy {100 * info['accuracy']:.1f}%)")
+
+
 _UNKNOWN = ("cohac_5modules", "cohac_unknown", "cohac_unknown_modes", "cohac")
 
 
@@ -113,12 +125,7 @@ def fig_5_11(preset: Source, out: str | os.PathLike, run: int = 0, stat: str = "
     success_over_training(axes[0], pick.runs, stat=stat, names=names)
     _panel(axes[0], "a", "Success rate")
     cfg = pick.any_config()
-    if res is not None:
-        info = mode_trace(axes[1], res, run=run, n_modes=_n_modes(res["config"], res), title=False)
-        _panel(axes[1], "b", f"Predicted vs true mode, run {run} (accuracy {100 * info['accuracy']:.1f}%)")
-    else:
-        _finish(axes[1], [])
-        _panel(axes[1], "b", "Predicted vs true mode")
+    _trace_panel(axes[1], res, run, "b", "Predicted vs true mode, run {run}", "Predicted vs true mode")
     if has_live:
         live_modules_over_training(axes[2], {_UNKNOWN[0]: res}, names=names, legend=False)
         mm = _find(res["config"], "max_modules")
@@ -161,17 +168,8 @@ def fig_5_12(preset: Source, out: str | os.PathLike, run: int = 0) -> str:
         cfg = pick.any_config()
         _panel(ax, next(letters), f"Active module loss: {_env_title(cfg) or g or 'env'}")
     mlp = next(((g, p) for g, p in panels if "cohac_mlp" in p.runs), None)
-    if mlp is not None:
-        res = mlp[1].runs["cohac_mlp"]
-        info = mode_trace(axes[1], res, run=run, n_modes=_n_modes(res["config"], res), title=False)
-        _panel(
-            axes[1],
-            "b",
-            f"MLP detector, run {run}: {_env_title(res['config'])} (accuracy {100 * info['accuracy']:.1f}%)",
-        )
-    else:
-        _finish(axes[1], [])
-        _panel(axes[1], "b", "MLP detector trace")
+    res = mlp[1].runs["cohac_mlp"] if mlp is not None else None
+    _trace_panel(axes[1], res, run, "b", "MLP detector, run {run}: {env}", "MLP detector trace")
     return _save(fig, out, "Figure 5.12: linear vs MLP next-state predictor", missing)
 
 
@@ -188,12 +186,7 @@ def fig_5_13(preset: Source, out: str | os.PathLike, run: int = 0, stat: str = "
     module_loss(axes[1], pick.runs, names=names)
     _panel(axes[1], "b", "Active module loss")
     res = pick.runs.get("cohac_buffer")
-    if res is not None:
-        info = mode_trace(axes[2], res, run=run, n_modes=_n_modes(res["config"], res), title=False)
-        _panel(axes[2], "c", f"Persistent-buffer detector, run {run} (accuracy {100 * info['accuracy']:.1f}%)")
-    else:
-        _finish(axes[2], [])
-        _panel(axes[2], "c", "Persistent-buffer detector trace")
+    _trace_panel(axes[2], res, run, "c", "Persistent-buffer detector, run {run}", "Persistent-buffer detector trace")
     cfg = pick.any_config()
     return _save(
         fig, out, f"Figure 5.13: persistent-buffer detector: {_env_title(cfg, _n_modes(cfg, res))}", pick.missing

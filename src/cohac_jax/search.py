@@ -24,14 +24,15 @@ worker is gone (same host: its process is dead; any host: no heartbeat for `stal
 WAITING with its params, so the next worker reruns that very trial (same number, same params) rather than
 losing it; after `max_requeues` such interruptions it is marked FAIL instead. A worker with nothing left to
 ask waits for the other workers' running trials, and picks up any that go back to the queue.
+
+The stages: `search_space` (the space and the objectives), `search_workers` (worker liveness, requeueing),
+this module (the study, a batch as one population, the loop, the CLI's report).
 """
 
 from __future__ import annotations
 
 import math
 import os
-import socket
-import threading
 import time
 from collections.abc import Callable, Mapping
 from typing import Any
@@ -40,251 +41,27 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optuna
-from optuna.distributions import BaseDistribution, CategoricalDistribution, FloatDistribution, IntDistribution
+from optuna.distributions import BaseDistribution, CategoricalDistribution, IntDistribution
 from optuna.trial import TrialState
 
 from cohac_jax import protocol
 from cohac_jax.api import Results
 from cohac_jax.config import ConfigError
-from cohac_jax.protocol import POPULATION_FIELDS, ExperimentConfig
+from cohac_jax.protocol import ExperimentConfig
+from cohac_jax.search_space import OBJECTIVES, Objective, objective_fn, parse_space
+from cohac_jax.search_workers import _HEARTBEAT, _WORKER, _give_back, _Heartbeat, _me, requeue_stale
 
-OBJECTIVES = ("final_success", "auc", "matched_accuracy")
-_DETECTOR_OBJECTIVES = ("matched_accuracy",)
+# worker internals the tests reach as `cohac_jax.search._x` (they live in search_workers)
+from cohac_jax.search_workers import _REQUEUES as _REQUEUES  # isort: skip
+from cohac_jax.search_workers import _host_key as _host_key  # isort: skip
+from cohac_jax.search_workers import _proc_start as _proc_start  # isort: skip
 
-# system attrs of a trial (not shown in trials_dataframe's user attrs)
-_WORKER, _HEARTBEAT, _REQUEUES = "cohac:worker", "cohac:heartbeat", "cohac:requeues"
+# the public names of `cohac_jax.search` (the CLI, experiments and tests import them from here), wherever they live
+__all__ = ["OBJECTIVES", "Objective", "objective_fn", "open_study", "parse_space", "parse_space_args", "report",
+           "requeue_stale", "search"]  # fmt: skip
+
 # user attrs of the study: what its trials measured, so a worker with other settings cannot join it
 _STUDY_KEYS = ("cohac:objective", "cohac:config")
-
-Objective = str | Callable[[Results], float]
-
-
-# ----------------------------------------------------------------------------------------------
-# The search space and the objective: checked on the host before anything compiles
-# ----------------------------------------------------------------------------------------------
-def parse_space(base: ExperimentConfig, space: Mapping[str, Any]) -> dict[str, BaseDistribution]:
-    """`space` -> {POPULATION_FIELDS name: optuna distribution}, validated against `base`.
-
-    Values: an optuna `FloatDistribution` / `IntDistribution` / `CategoricalDistribution` (of numbers), or
-    shorthand tuples `(lo, hi)` (uniform) and `(lo, hi, "log")`, which give an IntDistribution for an int
-    field (e.g. detector.warmup_windows). Raises ConfigError for unknown or shape-changing names, malformed
-    ranges, bounds the config rejects, and detector fields of an agent without a detector."""
-    from cohac_jax.presets import SECTIONS
-
-    if not isinstance(space, Mapping) or not space:
-        raise ConfigError(
-            f"search space = {space!r} is invalid: allowed a non-empty dict over {list(POPULATION_FIELDS)}"
-        )
-    known = {f"{s}.{f}" for s, cls in SECTIONS.items() for f in cls.__dataclass_fields__}
-    has_detector = protocol.build_agent(base).detector is not None
-    out: dict[str, BaseDistribution] = {}
-    for name, spec in space.items():
-        if name not in POPULATION_FIELDS:
-            why = (
-                "it changes shapes or the program (set it with --set / config.replace and search it in separate "
-                "studies)"
-                if name in known
-                else "unknown field"
-            )
-            raise ConfigError(f"search space: {name!r} cannot be searched ({why}); allowed: {list(POPULATION_FIELDS)}")
-        if name.startswith("detector.") and not has_detector:
-            raise ConfigError(f"search space: {name!r} has no effect: agent {base.agent!r} has no detector")
-        section, field = name.split(".", 1)
-        current = getattr(getattr(base, section), field)
-        dist = _distribution(name, spec, isinstance(current, int) and not isinstance(current, bool))
-        values = dist.choices if isinstance(dist, CategoricalDistribution) else (dist.low, dist.high)
-        for v in values:
-            try:
-                base.replace(population=({name: v},))
-            except ConfigError as e:
-                raise ConfigError(f"search space: {name!r} bound {v!r} is invalid for this config: {e}") from None
-        out[name] = dist
-    return out
-
-
-def _distribution(name: str, spec: Any, integer: bool) -> BaseDistribution:
-    if isinstance(spec, FloatDistribution) and integer:
-        raise ConfigError(f"search space: {name!r} is an int field: use an IntDistribution or int bounds")
-    if isinstance(spec, (FloatDistribution, IntDistribution)):
-        return spec
-    if isinstance(spec, CategoricalDistribution):
-        if not all(_is_number(c) and (not integer or isinstance(c, int)) for c in spec.choices):
-            kind = "ints" if integer else "numbers"
-            raise ConfigError(f"search space: {name!r} choices {spec.choices!r} must all be {kind}")
-        return spec
-    if isinstance(spec, BaseDistribution):
-        raise ConfigError(
-            f"search space: {name!r}: {type(spec).__name__} is not supported (FloatDistribution, "
-            "CategoricalDistribution of numbers, or (lo, hi[, 'log']))"
-        )
-    ok = isinstance(spec, (tuple, list)) and len(spec) in (2, 3) and all(_is_number(v) for v in spec[:2])
-    if ok and len(spec) == 3 and spec[2] != "log":
-        ok = False
-    if not ok:
-        raise ConfigError(
-            f"search space: {name!r} = {spec!r} is invalid: allowed (lo, hi), (lo, hi, 'log') or a distribution"
-        )
-    lo, hi, log = float(spec[0]), float(spec[1]), len(spec) == 3
-    if not lo < hi:
-        raise ConfigError(f"search space: {name!r} = {spec!r} is invalid: needs lo < hi")
-    if log and lo <= 0:
-        raise ConfigError(f"search space: {name!r} = {spec!r} is invalid: a log range needs lo > 0")
-    if integer:
-        if lo != int(lo) or hi != int(hi):
-            raise ConfigError(f"search space: {name!r} = {spec!r} is invalid: an int field needs int bounds")
-        return IntDistribution(int(lo), int(hi), log=log)
-    return FloatDistribution(lo, hi, log=log)
-
-
-def _is_number(v: Any) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-
-
-def objective_fn(base: ExperimentConfig, objective: Objective) -> tuple[str, Callable[[Results], tuple[float, list]]]:
-    """(name, fn) with fn(one setting's Results) -> (value, per-seed values); ConfigError if `base` cannot
-    produce that objective (no test phase, no detector)."""
-    if callable(objective):
-        name = getattr(objective, "__qualname__", repr(objective))
-        return name, lambda r: (float(objective(r)), [])
-    if objective not in OBJECTIVES:
-        raise ConfigError(f"objective = {objective!r} is invalid: allowed one of {list(OBJECTIVES)} or a callable")
-    if objective in _DETECTOR_OBJECTIVES and protocol.build_agent(base).detector is None:
-        raise ConfigError(f"objective {objective!r} needs a detector; agent {base.agent!r} has none")
-    if objective in ("final_success", "auc") and base.protocol.test_episodes_per_mode == 0:
-        raise ConfigError(f"objective {objective!r} needs test phases; protocol.test_episodes_per_mode is 0")
-    return objective, {"final_success": _final_success, "auc": _auc, "matched_accuracy": _matched}[objective]
-
-
-def _final_success(r: Results) -> tuple[float, list]:
-    s = r.summary.get("final_success")
-    return (float(s["mean"]), list(s["per_seed"])) if s else (math.nan, [])
-
-
-def _auc(r: Results) -> tuple[float, list]:
-    """Mean over test phases of the mean test success (over modes and episodes), per seed then averaged."""
-    if not len(r.tests):
-        return math.nan, []
-    per_run = r.tests.groupby(["run", "phase"])["success"].mean().groupby("run").mean()
-    return float(per_run.mean()), [round(float(v), 4) for v in per_run]
-
-
-def _matched(r: Results) -> tuple[float, list]:
-    s = r.summary.get("detector_matched_accuracy")
-    return (float(s["mean"]), list(s["per_seed"])) if s else (math.nan, [])
-
-
-# ----------------------------------------------------------------------------------------------
-# Workers: who runs a trial, and whether it is still alive
-# ----------------------------------------------------------------------------------------------
-def _read(path: str) -> str | None:
-    try:
-        with open(path) as f:
-            return f.read().strip()
-    except OSError:
-        return None
-
-
-def _proc_start(pid: int) -> tuple[str, str] | None:
-    """(state, start time in clock ticks) of a Linux process, None if there is no such process."""
-    stat = _read(f"/proc/{pid}/stat")
-    if stat is None:
-        return None
-    fields = stat[stat.rfind(")") + 2 :].split()  # the command name may hold spaces and parentheses
-    return fields[0], fields[19]
-
-
-def _host_key() -> str | None:
-    """Processes with the same key see each other's pids (same host, boot and pid namespace); None off Linux."""
-    boot = _read("/proc/sys/kernel/random/boot_id")
-    try:
-        ns = os.readlink("/proc/self/ns/pid")
-    except OSError:
-        ns = None
-    return f"{socket.gethostname()}|{boot}|{ns}" if boot and ns else None
-
-
-def _me() -> dict[str, Any]:
-    p = _proc_start(os.getpid())
-    return {"host": _host_key() or socket.gethostname(), "pid": os.getpid(), "start": p[1] if p else None}
-
-
-def _dead(worker: Mapping[str, Any] | None, host: str | None) -> bool:
-    """True only when the worker provably died: same host key and its process is gone, a zombie or reused."""
-    if not worker or host is None or worker.get("host") != host or worker.get("start") is None:
-        return False
-    p = _proc_start(int(worker["pid"]))
-    return p is None or p[0] in ("Z", "X") or p[1] != worker["start"]
-
-
-def _last_alive(t: optuna.trial.FrozenTrial) -> float:
-    hb = t.system_attrs.get(_HEARTBEAT)
-    if hb is not None:
-        return float(hb)
-    # no heartbeat yet: the worker asked it moments ago (or is not a cohac worker); datetime_start is local time
-    return t.datetime_start.timestamp() if t.datetime_start else time.time()
-
-
-def requeue_stale(study: optuna.Study, stale_after_s: float, max_requeues: int = 2) -> list[int]:
-    """Send RUNNING trials whose worker is gone back to WAITING (same params, rerun by the next ask), or to
-    FAIL once they were interrupted `max_requeues` times. Returns the numbers of the trials it changed."""
-    storage, host, now, changed = study._storage, _host_key(), time.time(), []
-    for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
-        if not (_dead(t.system_attrs.get(_WORKER), host) or now - _last_alive(t) > stale_after_s):
-            continue
-        # look again just before acting: another worker may have requeued it and a third taken it since
-        fresh = storage.get_trial(t._trial_id)
-        if fresh.state != TrialState.RUNNING or fresh.datetime_start != t.datetime_start:
-            continue
-        try:
-            n = int(t.system_attrs.get(_REQUEUES, 0)) + 1
-            if n > max_requeues:
-                storage.set_trial_user_attr(t._trial_id, "fail_reason", f"its worker stopped {n} times")
-                storage.set_trial_state_values(t._trial_id, TrialState.FAIL)
-            else:
-                _give_back(storage, t._trial_id, requeues=n)
-            changed.append(t.number)
-        except optuna.exceptions.UpdateFinishedTrialError:
-            pass  # its worker told it after all
-    return changed
-
-
-def _give_back(storage: Any, trial_id: int, requeues: int | None = None) -> None:
-    """RUNNING -> WAITING. Worker and heartbeat are cleared first so that nobody takes the trial for stale
-    between a later ask and its new worker's first heartbeat."""
-    storage.set_trial_system_attr(trial_id, _WORKER, None)
-    storage.set_trial_system_attr(trial_id, _HEARTBEAT, None)
-    if requeues is not None:
-        storage.set_trial_system_attr(trial_id, _REQUEUES, requeues)
-    storage.set_trial_state_values(trial_id, TrialState.WAITING)
-
-
-class _Heartbeat:
-    """A daemon thread stamping the batch's trials every `every` seconds (the compiled program releases the
-    GIL, so it keeps beating while XLA runs)."""
-
-    def __init__(self, storage: Any, trial_ids: list[int], every: float):
-        self.storage, self.ids, self.every = storage, trial_ids, every
-        self.stop = threading.Event()
-        self.thread = threading.Thread(target=self._run, daemon=True, name="cohac-search-heartbeat")
-
-    def beat(self) -> None:
-        for tid in self.ids:
-            try:
-                self.storage.set_trial_system_attr(tid, _HEARTBEAT, time.time())
-            except Exception:  # a finished trial or a storage hiccup: the next beat tries again
-                pass
-
-    def _run(self) -> None:
-        while not self.stop.wait(self.every):
-            self.beat()
-
-    def __enter__(self) -> _Heartbeat:
-        self.thread.start()
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        self.stop.set()
-        self.thread.join()
 
 
 # ----------------------------------------------------------------------------------------------

@@ -21,7 +21,7 @@ import jax
 import optuna
 
 import cohac_jax
-from cohac_jax import protocol
+from cohac_jax import protocol_loop  # `protocol.run` lives there and calls its init_state
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from tune_detector import SPACE, base_config  # noqa: E402
@@ -29,7 +29,7 @@ from tune_detector import SPACE, base_config  # noqa: E402
 
 def bench(base: cohac_jax.Config, batch: int, steady_batches: int, seeds: tuple[int, ...]) -> dict:
     init_times: list[float] = []
-    real_init = protocol.init_state
+    real_init = protocol_loop.init_state
 
     def timed_init(agent, cfg):
         t = time.perf_counter()
@@ -37,7 +37,7 @@ def bench(base: cohac_jax.Config, batch: int, steady_batches: int, seeds: tuple[
         init_times.append(time.perf_counter() - t)
         return state
 
-    protocol.init_state = timed_init
+    protocol_loop.init_state = timed_init
     try:
         storage = optuna.storages.InMemoryStorage()
         kw = dict(objective="matched_accuracy", batch_size=batch, seeds=seeds, storage=storage, study_name=f"b{batch}")
@@ -48,7 +48,7 @@ def bench(base: cohac_jax.Config, batch: int, steady_batches: int, seeds: tuple[
         study = cohac_jax.search(base, SPACE, n_trials=batch * (1 + steady_batches), sampler_seed=0, **kw)
         steady = (time.perf_counter() - t1) / steady_batches
     finally:
-        protocol.init_state = real_init
+        protocol_loop.init_state = real_init
     states = [t.state.name for t in study.trials]
     return {
         "batch_size": batch,

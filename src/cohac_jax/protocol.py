@@ -15,16 +15,15 @@ Choices (SPEC left them open):
 - The detector scores and switches during test episodes (the agent needs a module to act) but does
   not learn; each test phase starts from the detector state of training and its changes are
   discarded, so tests never perturb training.
+
+The stages: the config (`ExperimentConfig`, `ProtocolConfig`) is in `experiment_config`, the compiled programs and
+their inputs are here, the host loop (`run`) is in `protocol_loop`; this module re-exports both, so `protocol.X` is
+where it always was.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import json
-import os
-import time
-from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import partial
 from typing import Any
 
@@ -35,170 +34,17 @@ import numpy as np
 from cohac_jax import detector as D
 from cohac_jax import detector_cusum as C
 from cohac_jax import hac as H
-from cohac_jax.agents import AGENTS, Agent, check_agent, make_agent
-from cohac_jax.config import ConfigError, EnvConfig, HacConfig, _Base, _fail, _int
-from cohac_jax.detector import DetectorConfig
+from cohac_jax.agents import Agent, make_agent
+from cohac_jax.config import ConfigError
 from cohac_jax.envs import make_env, mode_params, mode_schedule
 from cohac_jax.envs.mode_table import ModeTable
+
+# the config stage, re-exported: `protocol.ExperimentConfig` etc. stay where every caller finds them
+from cohac_jax.experiment_config import POPULATION_FIELDS as POPULATION_FIELDS
+from cohac_jax.experiment_config import ExperimentConfig, ProtocolConfig
 from cohac_jax.hac import TrainState, test_episode, train_episode
 
 PyTree = Any
-
-
-@dataclass(frozen=True)
-class ProtocolConfig(_Base):
-    episodes: int = 3000  # training episodes
-    test_every: int = 200  # K: training episodes between test phases
-    test_episodes_per_mode: int = 200
-    test_advances_schedule: bool = False  # do test episodes count towards the mode schedule?
-    # how a mode's test episodes execute (`test_phase`): True side by side, False one after another, None
-    # (default) side by side on an accelerator only. Speed only: results are the same either way
-    test_parallel: bool | None = None
-    chunk_episodes: int = 50  # training episodes per compiled call (host granularity only)
-    # N training episodes collected side by side by each run's agent (same mode), then N x the updates:
-    # 1 is the thesis's sequential protocol; more cuts a run's wall time (the ant) at the same updates per episode
-    envs_per_run: int = 1
-
-    def __post_init__(self) -> None:
-        _int(self, "episodes", 1)
-        _int(self, "test_every", 1)
-        _int(self, "test_episodes_per_mode", 0)
-        _int(self, "chunk_episodes", 1)
-        _int(self, "envs_per_run", 1, 4096)
-        n = self.envs_per_run
-        for name in ("episodes", "test_every"):  # chunks are rounded down to a multiple of it (`plan`)
-            if getattr(self, name) % n:
-                _fail("ProtocolConfig", name, getattr(self, name), f"a multiple of envs_per_run = {n}")
-        if not isinstance(self.test_advances_schedule, bool):
-            _fail("ProtocolConfig", "test_advances_schedule", self.test_advances_schedule, "True or False")
-        if self.test_parallel is not None and not isinstance(self.test_parallel, bool):
-            _fail("ProtocolConfig", "test_parallel", self.test_parallel, "None, True or False")
-
-
-# Numeric fields a population may vary across its runs (traced per run, so they share one program)
-POPULATION_FIELDS = tuple(f"hac.{f}" for f in H.HYPER_FIELDS) + tuple(f"detector.{f}" for f in D.HYPER_FIELDS)
-# and the cusum detector's (detector.kind = "cusum")
-_DETECTOR_TRACED = D.HYPER_FIELDS + tuple(f for f in C.HYPER_FIELDS if f not in D.HYPER_FIELDS)
-POPULATION_FIELDS += tuple(f"detector.{f}" for f in _DETECTOR_TRACED[len(D.HYPER_FIELDS) :])
-
-
-@dataclass(frozen=True)
-class ExperimentConfig(_Base):
-    """One agent on one env under the protocol, for a list of seeds: everything a run needs.
-
-    `population`: settings of numeric hyper-parameters (each a dict from a `POPULATION_FIELDS` name such as
-    "detector.phi" to a value, the rest as in this config). Every setting runs with every seed, all as one
-    compiled program: runs = settings x seeds, setting-major. Empty: one setting, this config's values."""
-
-    agent: str = "cohac"
-    env: EnvConfig = field(default_factory=EnvConfig)
-    hac: HacConfig = field(default_factory=HacConfig)
-    detector: DetectorConfig = field(default_factory=DetectorConfig)
-    protocol: ProtocolConfig = field(default_factory=ProtocolConfig)
-    seeds: tuple[int, ...] = (0, 1, 2, 3, 4)
-    moduled_level: int = 0
-    population: tuple[dict[str, float], ...] = ()
-
-    def __post_init__(self) -> None:
-        if isinstance(self.seeds, list):
-            object.__setattr__(self, "seeds", tuple(self.seeds))
-        if isinstance(self.population, list):
-            object.__setattr__(self, "population", tuple(self.population))
-        for name, cls in (
-            ("env", EnvConfig),
-            ("hac", HacConfig),
-            ("detector", DetectorConfig),
-            ("protocol", ProtocolConfig),
-        ):
-            if not isinstance(getattr(self, name), cls):
-                _fail("ExperimentConfig", name, getattr(self, name), f"a {cls.__name__}")
-        if not (
-            isinstance(self.seeds, tuple)
-            and self.seeds
-            and all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in self.seeds)
-        ):
-            _fail("ExperimentConfig", "seeds", self.seeds, "a non-empty tuple of non-negative ints")
-        if len(set(self.seeds)) != len(self.seeds):
-            _fail("ExperimentConfig", "seeds", self.seeds, "distinct seeds")
-        if self.agent not in AGENTS:
-            _fail("ExperimentConfig", "agent", self.agent, f"one of {list(AGENTS)}")
-        check_agent(self.agent, self.hac.levels, self.moduled_level, self.env.n_modes, self.detector)
-        n, p = self.protocol.envs_per_run, self.protocol
-        if self.env.n_modes > 1 and self.env.switch_every % n:  # one mode: the schedule never switches
-            _fail("EnvConfig", "switch_every", self.env.switch_every, f"a multiple of protocol.envs_per_run = {n}")
-        if p.test_advances_schedule and (p.test_episodes_per_mode * self.env.n_modes) % n:
-            _fail(
-                "ProtocolConfig",
-                "test_episodes_per_mode",
-                p.test_episodes_per_mode,
-                f"with test_advances_schedule, test episodes per phase a multiple of envs_per_run = {n}",
-            )
-        if not isinstance(self.population, tuple):
-            _fail("ExperimentConfig", "population", self.population, "a tuple of dicts")
-        for k, setting in enumerate(self.population):
-            if not isinstance(setting, dict):
-                _fail("ExperimentConfig", f"population[{k}]", setting, f"a dict over {list(POPULATION_FIELDS)}")
-            for name in setting:
-                if name not in POPULATION_FIELDS:
-                    _fail(
-                        "ExperimentConfig",
-                        f"population[{k}]",
-                        name,
-                        f"keys among {list(POPULATION_FIELDS)} (shape-changing fields need separate programs)",
-                    )
-            try:
-                self.setting_config(k)  # validates every value's range
-            except ConfigError as e:
-                raise ConfigError(f"ExperimentConfig.population[{k}]: {e}") from None
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> ExperimentConfig:
-        """The config of a `to_dict()` (a results directory's config.json), validated again."""
-        sections = {"env": EnvConfig, "hac": HacConfig, "detector": DetectorConfig, "protocol": ProtocolConfig}
-        conv = lambda sec: {k: tuple(v) if isinstance(v, list) else v for k, v in sec.items()}
-        return cls(
-            agent=d["agent"],
-            **{name: c(**conv(d[name])) for name, c in sections.items()},
-            seeds=tuple(d["seeds"]),
-            moduled_level=d.get("moduled_level", 0),
-            population=tuple(d.get("population", ())),
-        )
-
-    @property
-    def n_settings(self) -> int:
-        return max(1, len(self.population))
-
-    @property
-    def runs(self) -> int:
-        return self.n_settings * len(self.seeds)
-
-    @property
-    def run_seeds(self) -> tuple[int, ...]:
-        """The seed of every run (settings x seeds, setting-major)."""
-        return tuple(self.seeds) * self.n_settings
-
-    @property
-    def run_settings(self) -> tuple[int, ...]:
-        """The population setting of every run."""
-        return tuple(k for k in range(self.n_settings) for _ in self.seeds)
-
-    def setting_config(self, k: int) -> ExperimentConfig:
-        """This config with population setting k's values (and no population)."""
-        setting = self.population[k] if self.population else {}
-        hac = self.hac.replace(**{n[4:]: v for n, v in setting.items() if n.startswith("hac.")})
-        det = self.detector.replace(**{n[9:]: v for n, v in setting.items() if n.startswith("detector.")})
-        return dataclasses.replace(self, hac=hac, detector=det, population=())
-
-    def static_config(self) -> ExperimentConfig:
-        """The shape-determining part: traced fields set to their defaults and no seeds or population, so
-        configs that differ only in traced values share one compiled program."""
-        hac0, det0 = HacConfig(), DetectorConfig()
-        return dataclasses.replace(
-            self,
-            hac=self.hac.replace(**{f: getattr(hac0, f) for f in H.HYPER_FIELDS}),
-            detector=self.detector.replace(**{f: getattr(det0, f) for f in _DETECTOR_TRACED}),
-            population=(),
-        )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -320,7 +166,7 @@ def parallel_tests(p: ProtocolConfig) -> bool:
 
 
 # ----------------------------------------------------------------------------------------------
-# The host loop
+# What the programs take: the agent, every run's state, the runs mesh, test keys; one chunk run
 # ----------------------------------------------------------------------------------------------
 def build_agent(cfg: ExperimentConfig) -> Agent:
     """The static agent (the compiled programs' key): built from `cfg.static_config()`, so the traced
@@ -440,191 +286,9 @@ def check_finite(m: dict, chunk: Chunk, seeds: tuple[int, ...]) -> None:
         )
 
 
-class RunDirError(RuntimeError):
-    """The output directory cannot be used as asked (exists, belongs to another config, is locked)."""
+# the host loop, re-exported: `protocol.run` etc. stay where every caller finds them (it imports the programs above,
+# so it comes last; `cohac_jax/__init__` imports this module first)
+from cohac_jax import protocol_loop as _loop  # noqa: E402
 
-
-def _prepare_dir(out: str, cfg: ExperimentConfig, resume: bool) -> None:
-    from cohac_jax.checkpoint import fingerprint
-    from cohac_jax.results import atomic_write_json
-
-    cfg_file = os.path.join(out, "config.json")
-    if os.path.exists(cfg_file):
-        if not resume:
-            raise RunDirError(
-                f"{out} already holds results; pass resume=True (--resume) to continue it, "
-                "or choose another output directory (nothing was overwritten)"
-            )
-        with open(cfg_file) as f:
-            old = json.load(f)
-        if fingerprint(old) != fingerprint(cfg.to_dict()):
-            raise RunDirError(
-                f"{out} holds results of a different config; refusing to resume into it (nothing was overwritten)"
-            )
-    os.makedirs(out, exist_ok=True)
-    atomic_write_json(cfg_file, cfg.to_dict())
-
-
-def run(
-    cfg: ExperimentConfig,
-    out: str | None = None,
-    resume: bool = False,
-    progress: bool = True,
-    checkpoint_every: int = 1,
-    checkpoint: bool = True,
-    on_chunk: Callable[[int, Chunk, dict], None] | None = None,
-    check_divergence: bool = True,
-    devices: int | None = None,
-) -> dict[str, Any]:
-    """Run the whole protocol of `cfg` for all its seeds; write results (and checkpoints) under `out`.
-
-    `check_divergence`: raise DivergenceError at the first non-finite metric (default). Off, a diverged run
-    keeps its NaN metrics and the others go on (runs are independent): a search marks that trial failed.
-    `checkpoint`: False writes only the tables (a run that cannot resume, e.g. to bring results back from a
-    remote machine without the replay rings). `devices`: local devices to shard the runs over (None: all; see
-    `runs_sharding`); results do not depend on it.
-
-    Returns {'state': final batched TrainState, 'tests'/'train'/'windows': DataFrames, 'summary': dict,
-    'wall_s': float}. With `resume`, continues from the newest valid checkpoint in `out`.
-    """
-    from cohac_jax import progress as P
-    from cohac_jax.checkpoint import Checkpointer, fingerprint
-    from cohac_jax.results import ResultsStore, summarize, test_rows, train_rows, window_rows
-
-    check(cfg)
-    if resume and not checkpoint:
-        raise RunDirError("resume needs checkpoints: run without checkpoint=False (--no-checkpoint)")
-    if not isinstance(checkpoint_every, int) or checkpoint_every < 1:
-        raise ConfigError(f"checkpoint_every = {checkpoint_every!r} is invalid: allowed a positive int")
-    t0 = time.time()
-    sharding = runs_sharding(cfg.runs, devices)
-    agent = build_agent(cfg)
-    modes = training_modes(cfg)
-    chunks = plan(cfg.protocol)
-    state = shard(init_state(agent, cfg), sharding)
-    seeds = cfg.run_seeds
-    store = ResultsStore(out)
-    first, ckpt, fp = 0, None, fingerprint(cfg.to_dict())
-    lock = None
-    if out is not None:
-        lock = open_dir(out, cfg, resume)
-        if checkpoint:
-            ckpt = Checkpointer(os.path.join(out, "checkpoints"))
-        step = ckpt.latest() if (resume and ckpt is not None) else None
-        if step is not None:
-            state, meta = ckpt.restore(step, state, fp)
-            state = shard(state, sharding)
-            first = int(meta["chunk"]) + 1
-            store = ResultsStore.load(out)
-            store.truncate(int(meta["chunk"]))
-    done_eps = sum(c.n for c in chunks[:first] if c.kind == "train")
-    # what a user watches (`progress`): episodes done, the newest test success per mode, the detector's live modules
-    bar = P.Progress(
-        cfg.protocol.episodes,
-        f"{cfg.agent} {cfg.env.name}/{cfg.env.modes} x{cfg.runs}",
-        enabled=progress,
-        initial=done_eps,
-        status_path=None if out is None else os.path.join(out, P.STATUS_FILE),
-    )
-    shown: dict[str, Any] = {}
-    bar.note(["compiling, then the first chunk"])
-    try:
-        for k in range(first, len(chunks)):
-            c = chunks[k]
-            state, m = run_chunk(agent, cfg, state, c, modes, sharding)
-            if check_divergence:  # before anything of this chunk is written
-                check_finite(m, c, seeds)
-                if c.kind == "train" and state.tracker is not None:
-                    check_finite({"detector.lam": np.asarray(state.tracker.lam)[None]}, c, seeds)
-            if c.kind == "train":
-                store.add("train", _with_setting(train_rows(m, seeds, c.start, k), cfg))
-                store.add("windows", _with_setting(window_rows(m, seeds, c.start, k), cfg))
-                shown.update(live=P.live_modules(state.tracker), train=float(m["success"].mean()))
-                bar.update(c.start + c.n, P.status_parts(**shown))
-            else:
-                store.add("tests", _with_setting(test_rows(m, seeds, c.n, c.start, k), cfg))
-                compiled = "test" not in shown  # this session's first test phase paid its compile
-                shown["test"] = P.test_success(m)
-                bar.update(c.start, P.status_parts(**shown), force=True, compiled=compiled)
-            store.flush()
-            if ckpt is not None and ((k + 1) % checkpoint_every == 0 or k == len(chunks) - 1):
-                # the resolved mode table rides along: a checkpoint alone tells which physics its agents met
-                ckpt.save(k, state, {"chunk": k, "fingerprint": fp, "mode_table": cfg.env.table.to_dict()})
-            if on_chunk is not None:
-                on_chunk(k, c, m)
-    finally:
-        bar.close()
-        if ckpt is not None:
-            ckpt.close()
-        _unlock(lock)
-    summary = summarize(store, cfg.env.n_modes)
-    if cfg.population:
-        summary["settings"] = [
-            {"setting": k, "values": cfg.population[k], **summarize(store, cfg.env.n_modes, setting=k)}
-            for k in range(cfg.n_settings)
-        ]
-    return finish(cfg, store, summary, out, state, t0, 1 if sharding is None else sharding.mesh.size)
-
-
-def finish(cfg, store, summary: dict, out: str | None, state: Any, t0: float, devices: int) -> dict[str, Any]:
-    """A run's facts added to its summary, summary.json written, and `run`'s return value (also brax_baselines')."""
-    from cohac_jax.results import atomic_write_json
-
-    summary.update(
-        agent=cfg.agent,
-        env=cfg.env.name,
-        modes=cfg.env.modes,
-        **({"mode_table": cfg.env.table.to_dict()} if cfg.env.mode_table is not None else {}),
-        seeds=list(cfg.seeds),
-        device=jax.devices()[0].device_kind,
-        devices=devices,
-        wall_s=round(time.time() - t0, 2),
-    )
-    if out is not None:
-        atomic_write_json(os.path.join(out, "summary.json"), summary)
-    return {
-        "state": state,
-        "summary": summary,
-        "wall_s": time.time() - t0,
-        **{t: store.frame(t) for t in ("tests", "train", "windows")},
-    }
-
-
-def _with_setting(rows, cfg: ExperimentConfig):
-    """Tag table rows with the population setting of their run."""
-    if len(rows):
-        rows.insert(rows.columns.get_loc("run") + 1, "setting", np.asarray(cfg.run_settings)[rows["run"].to_numpy()])
-    return rows
-
-
-def open_dir(out: str, cfg, resume: bool):
-    """Lock `out` and check (resume) or write its config.json; returns the lock (release it with `_unlock`)."""
-    lock = _lock(out)
-    try:
-        _prepare_dir(out, cfg, resume)
-    except BaseException:
-        _unlock(lock)
-        raise
-    return lock
-
-
-def _lock(out: str):
-    """An exclusive lock on `out` so two runs never write one directory (fcntl; released at exit)."""
-    import fcntl
-
-    os.makedirs(out, exist_ok=True)
-    f = open(os.path.join(out, ".lock"), "w")
-    try:
-        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
-        f.close()
-        raise RunDirError(f"{out} is in use by another run (locked); choose another output directory") from None
-    return f
-
-
-def _unlock(f) -> None:
-    if f is not None:
-        import fcntl
-
-        fcntl.flock(f, fcntl.LOCK_UN)
-        f.close()
+RunDirError, run, finish, open_dir = _loop.RunDirError, _loop.run, _loop.finish, _loop.open_dir
+_lock, _unlock, _prepare_dir, _with_setting = _loop._lock, _loop._unlock, _loop._prepare_dir, _loop._with_setting

@@ -1,10 +1,17 @@
-"""Speed changes to the acting loop keep every result bit for bit (HOUSE rule: identical where the math is unchanged).
+"""Speed changes to the acting loop keep every result bit for bit (identical where the math is unchanged).
 
-`tests/data/step_digests.json` holds a digest of every leaf (by path) of the final training state, the training
-metrics and one test phase's metrics of tiny runs of several agents, written by this file at the commit named in it,
-before the acting loop's speed changes (batched random draws, packed episode rows, unrolled pendulum substeps, several
-steps per loop iteration): `python tests/test_step_identical.py --write --at COMMIT` runs this file on that commit's
-`src` (git archive). A change that alters the math on purpose regenerates it and says why.
+Portable checks, two computations in one process (XLA's CPU backend compiles for the host's instruction set, so
+reductions and FMA contraction differ from one CPU to the next, but never between two programs of one process
+built from the same operations): several environment steps per loop iteration against one, on tiny runs of
+several agents, every leaf of the final training state and of the training and test metrics.
+
+An extra check, where it applies: `tests/data/step_digests.json` holds a digest of every leaf of the same tiny
+runs, written by this file at the commit named in it, before the acting loop's speed changes (batched random
+draws, packed episode rows, unrolled pendulum substeps, several steps per loop iteration), on a CPU whose
+instruction-set level the JSON names (`isa`). It runs only where this host compiles for that level (the
+host's features and any `--xla_cpu_max_isa` cap in XLA_FLAGS); elsewhere it is skipped and says why.
+`python tests/test_step_identical.py --write --at COMMIT` rewrites it from that commit's `src` (git archive) on
+this host. A change that alters the math on purpose regenerates it and says why.
 """
 
 from __future__ import annotations
@@ -75,11 +82,62 @@ def digests(agent: str, **hac) -> dict[str, str]:
     return {**leaf_digests("state", state), **leaf_digests("train", train_m), **leaf_digests("test", test_m)}
 
 
+# XLA's CPU instruction-set levels, lowest first (the names `--xla_cpu_max_isa` takes), and the /proc/cpuinfo
+# flag that marks each
+ISA_LEVELS = (("SSE4_2", "sse4_2"), ("AVX", "avx"), ("AVX2", "avx2"), ("AVX512", "avx512f"))
+
+
+def host_isa(flags: set[str] | None = None, xla_flags: str | None = None) -> str:
+    """The instruction-set level XLA compiles for here: the highest of ISA_LEVELS the CPU has, capped by
+    `--xla_cpu_max_isa` in XLA_FLAGS (`flags`, `xla_flags`: the host's, read when None)."""
+    if flags is None:
+        try:
+            with open("/proc/cpuinfo") as f:
+                line = next((ln for ln in f if ln.startswith("flags")), "")
+        except OSError:
+            line = ""
+        flags = set(line.split(":", 1)[-1].split())
+    names = [n for n, _ in ISA_LEVELS]
+    level = max((i for i, (_, flag) in enumerate(ISA_LEVELS) if flag in flags), default=-1)
+    xla_flags = os.environ.get("XLA_FLAGS", "") if xla_flags is None else xla_flags
+    for f in xla_flags.split():
+        if f.lstrip("-").startswith("xla_cpu_max_isa="):
+            cap = f.split("=", 1)[1].upper()
+            # a level XLA knows beyond these (AVX512_VNNI, ...) caps nothing they name
+            level = min(level, names.index(cap)) if cap in names else level
+    return names[level] if level >= 0 else "unknown"
+
+
+def test_host_isa_reads_features_and_the_xla_cap():
+    assert host_isa({"sse4_2", "avx", "avx2", "fma", "avx512f"}, "") == "AVX512"
+    assert host_isa({"sse4_2", "avx", "avx2", "fma"}, "") == "AVX2"
+    capped = "--xla_gpu_deterministic_ops=true --xla_cpu_max_isa=AVX2"
+    assert host_isa({"sse4_2", "avx", "avx2", "avx512f"}, capped) == "AVX2"
+    assert host_isa({"sse4_2", "avx", "avx2"}, "--xla_cpu_max_isa=avx512") == "AVX2"  # a cap above the CPU's level
+    assert host_isa(set(), "") == "unknown"
+
+
+@pytest.mark.parametrize("agent", AGENTS)
+def test_several_steps_per_loop_iteration_are_bit_identical_to_one(agent):
+    # a finished run stands still, so the extra steps at an episode's end change nothing
+    one, three = digests(agent, steps_per_iteration=1), digests(agent, steps_per_iteration=3)
+    assert sorted(one) == sorted(three), "leaves added or lost"
+    differ = [p for p in one if one[p] != three[p]]
+    assert not differ, f"{len(differ)} of {len(one)} leaves differ between 3 steps per iteration and 1: {differ[:6]}"
+
+
 @pytest.mark.parametrize(("agent", "steps_per_iteration"), [("hac", 1), ("cohac", 1), ("cohac", 3)])
 def test_training_and_testing_are_bit_identical_to_the_recorded_digests(agent, steps_per_iteration):
     with open(PATH) as f:
-        want = json.load(f)["digests"][agent]
-    # 3 steps per loop iteration: a finished run stands still, so the extra steps at an episode's end change nothing
+        record = json.load(f)
+    if record["jax"] != jax.__version__:
+        pytest.skip(f"the digests were recorded with jax {record['jax']}, this is {jax.__version__}: another compiler")
+    if host_isa() != record["isa"]:
+        pytest.skip(
+            f"the digests were recorded compiling for {record['isa']} ({record['cpu']}); this host compiles for "
+            f"{host_isa()}: bits differ across instruction sets (the in-process checks above still ran)"
+        )
+    want = record["digests"][agent]
     got = digests(agent, steps_per_iteration=steps_per_iteration)
     assert sorted(set(got) - set(want)) == sorted(ADDED_LEAVES.get(agent, {})), "leaves added or lost"
     differ = [p for p in want if got.get(p) != want[p]]
@@ -106,7 +164,16 @@ def test_matmul_precision_is_validated_and_reaches_the_compiled_program():
 
 
 def _write(commit: str) -> None:
-    out = {"commit": commit, "jax": jax.__version__, "digests": {a: digests(a) for a in AGENTS}}
+    import platform
+
+    cpu = next((ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("model name")), "")
+    out = {
+        "commit": commit,
+        "jax": jax.__version__,
+        "isa": host_isa(),
+        "cpu": f"{cpu or platform.processor()} ({platform.machine()})",
+        "digests": {a: digests(a) for a in AGENTS},
+    }
     with open(PATH + ".tmp", "w") as f:
         json.dump(out, f, indent=1)
     os.replace(PATH + ".tmp", PATH)

@@ -107,7 +107,9 @@ def _moduled(hac: Hac, agent: AgentState, i: int, stack: PyTree, idx: Array, rea
     vmap over runs it runs as many passes as the run with the most, the others keeping their carry). The per-update
     metrics are rebuilt as the masked mean over modules that every module's update, masked, gave."""
     M, n = hac.levels[i].n_modules, idx.shape[0]
-    probe = jax.eval_shape(lambda: _update(hac, agent, i, _take(stack, 0), idx[0, 0], 0)[1])
+    # the probe's rows by shape: with no updates (n = 0) `idx` has no row to index
+    rows = jax.ShapeDtypeStruct(idx.shape[2:], idx.dtype)
+    probe = jax.eval_shape(lambda r: _update(hac, agent, i, _take(stack, 0), r, 0)[1], rows)
     values = {k: jnp.zeros((n, M), v.dtype) for k, v in probe.items()}
 
     def one_module(carry):

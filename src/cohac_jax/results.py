@@ -26,6 +26,12 @@ import pandas as pd
 from cohac_jax import metrics as M
 
 TABLES = ("tests", "train", "windows")
+# the columns every row of a table has, whatever the agent (the header of a table with no rows)
+KEY_COLUMNS = {
+    "tests": ("chunk", "seed", "run", "phase", "after_episodes", "mode", "success", "mean_length"),
+    "train": ("chunk", "seed", "run", "episode"),
+    "windows": ("chunk", "seed", "run", "episode", "true_mode"),
+}
 
 
 def atomic_write_text(path: str, text: str) -> None:
@@ -155,7 +161,10 @@ class ResultsStore:
             return
         for t in TABLES:
             df = self.frame(t)
-            atomic_write_text(os.path.join(self.path, f"{t}.csv"), df.to_csv(index=False))
+            # a table with no rows yet (windows of an agent without a detector) still gets its header: every
+            # CSV of a results directory reads as a table
+            text = df.to_csv(index=False) if len(df.columns) else ",".join(KEY_COLUMNS[t]) + "\n"
+            atomic_write_text(os.path.join(self.path, f"{t}.csv"), text)
 
     def truncate(self, last_chunk: int) -> None:
         """Drop rows written after chunk `last_chunk` (used when resuming from a checkpoint)."""

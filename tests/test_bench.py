@@ -112,3 +112,24 @@ def test_cli_bench_writes_records_with_the_documented_keys(tmp_path):
         assert r["steps_per_s_total"] > 0 and 0 <= r["update_share"] <= 1
     bad = runner.invoke(app, ["bench", "--workload", "cartpole"])
     assert bad.exit_code == 2 and "allowed" in bad.output
+
+
+@pytest.mark.parametrize("workload", [w for w in bench.WORKLOADS if w != "reference-pendulum"])
+def test_cli_bench_runs_every_workload_at_a_tiny_size(tmp_path, workload):
+    """Every workload through `cohac bench` as a user runs it, cut short (the reference workload runs above),
+    the update-free twin included: the thesis workload's twin once failed in the shape probe of a moduled level
+    with no updates to index."""
+    import json
+
+    from typer.testing import CliRunner
+
+    from cohac_jax.cli import app
+
+    out = tmp_path / "bench.json"
+    args = ["bench", "--workload", workload, "--runs", "1", "--episodes", "1", "--max-actions", "5", "--no-progress"]
+    res = CliRunner().invoke(app, [*args, "--json", str(out)])
+    assert res.exit_code == 0, res.output
+    (r, *extra) = json.loads(out.read_text())
+    assert r["workload"] == workload and r["max_actions"] == 5 and r["steps_per_s_total"] > 0
+    assert 0 <= r["update_share"] <= 1
+    assert [x["workload"] for x in extra] == (["ant-step"] if workload == "ant" else [])

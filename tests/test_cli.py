@@ -39,6 +39,14 @@ def test_smoke_preset_end_to_end_with_figures(tmp_path):
         tests = pd.read_csv(os.path.join(d, "tests.csv"))
         assert sorted(tests["mode"].unique()) == [0, 1] and len(tests) == 2 * 2 * 2  # phases x modes x seeds
         assert os.path.exists(os.path.join(d, "summary.json"))
+    # every table reads as a table, the windows of hac (no detector) too: its header and no rows
+    csvs = [os.path.join(r, f) for r, _, fs in os.walk(out) for f in fs if f.endswith(".csv")]
+    assert len(csvs) >= 6, csvs
+    for f in csvs:
+        assert len(pd.read_csv(f).columns) > 0, f
+    hac_windows = pd.read_csv(os.path.join(out, "hac", "windows.csv"))
+    assert len(hac_windows) == 0 and {"seed", "run", "episode", "true_mode"} <= set(hac_windows.columns)
+    assert len(pd.read_csv(os.path.join(out, "cohac", "windows.csv"))) > 0
     res = runner.invoke(app, ["plot", out])
     assert res.exit_code == 0, res.output
     pngs = os.listdir(os.path.join(out, "figures"))

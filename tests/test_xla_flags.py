@@ -19,3 +19,9 @@ def test_with_defaults_appends_only_unnamed_flags():
     assert xla_flags.with_defaults(" --xla_gpu_deterministic_ops ") == "--xla_gpu_deterministic_ops"
     once = xla_flags.with_defaults("--a=1")
     assert xla_flags.with_defaults(once) == once  # idempotent: child processes inherit the environment
+
+
+def test_an_instruction_set_cap_in_xla_flags_is_kept_beside_the_defaults():
+    # CI's second leg sets --xla_cpu_max_isa=AVX2: the package's defaults join it, the cap kept as given
+    merged = xla_flags.with_defaults("--xla_cpu_max_isa=AVX2").split()
+    assert merged == ["--xla_cpu_max_isa=AVX2", "--xla_gpu_deterministic_ops=true"]

@@ -17,6 +17,9 @@ def bench(
     workload: Annotated[str, typer.Option(help="thesis-pendulum | reference-pendulum | ant")] = "thesis-pendulum",
     runs: Annotated[str, typer.Option(help="run counts, comma-separated (e.g. 1,8,64,256)")] = "1,8",
     episodes: Annotated[int, typer.Option(min=1, help="training episodes per timed chunk")] = 3,
+    max_actions: Annotated[
+        int | None, typer.Option(min=1, help="cut episodes to this many agent actions (a quick check)")
+    ] = None,
     json_out: Annotated[str | None, typer.Option("--json", help="write one record per run count here")] = None,
     hlo_stats: Annotated[
         bool, typer.Option("--hlo-stats", help="print op counts per while-loop body of the compiled chunk; no timing")
@@ -45,13 +48,13 @@ def bench(
         stages[0] += 1
 
     try:
-        _bench(B, workload, counts, episodes, json_out, hlo_stats, records, stage, bar.echo)
+        _bench(B, workload, counts, episodes, max_actions, json_out, hlo_stats, records, stage, bar.echo)
         bar.update(stages[0])
     finally:
         bar.close()
 
 
-def _bench(B, workload: str, counts: list[int], episodes: int, json_out, hlo_stats: bool, records, stage, echo):
+def _bench(B, workload: str, counts: list[int], episodes: int, max_actions, json_out, hlo_stats, records, stage, echo):
     from cohac_jax.results import atomic_write_json
 
     if hlo_stats:
@@ -68,7 +71,7 @@ def _bench(B, workload: str, counts: list[int], episodes: int, json_out, hlo_sta
         f"{'update share':>13}  device"
     )
     for n in counts:
-        r = B.bench_training(workload, n, episodes, stage=stage)
+        r = B.bench_training(workload, n, episodes, max_actions=max_actions, stage=stage)
         records.append(r)
         echo(
             f"{n:>5} {r['steps_per_s_per_run']:>12.0f} {r['steps_per_s_total']:>14.0f} "

@@ -178,7 +178,8 @@ class ResultsStore:
         for t in TABLES:
             f = os.path.join(path, f"{t}.csv")
             if os.path.exists(f) and os.path.getsize(f) > 1:
-                store.tables[t] = [pd.read_csv(f)]
+                df = pd.read_csv(f)
+                store.tables[t] = [df] if len(df) else []  # a header alone: no rows yet
         return store
 
 

@@ -177,6 +177,8 @@ class ResultsStore:
         store = cls(path)
         for t in TABLES:
             f = os.path.join(path, f"{t}.csv")
+            if not os.path.exists(f) and os.path.exists(f + ".gz"):
+                f += ".gz"  # a committed record keeps its large tables gzipped; pandas reads them as they are
             if os.path.exists(f) and os.path.getsize(f) > 1:
                 store.tables[t] = [pd.read_csv(f)]
         return store

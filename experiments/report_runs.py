@@ -1,4 +1,4 @@
-"""A markdown table of every results directory under DIR (e.g. the output of experiments/gpu_runs.py).
+"""A markdown table of every results directory under DIR (e.g. the output of `cohac grid` or `cohac train`).
 
     python experiments/report_runs.py DIR [--json FILE]
 

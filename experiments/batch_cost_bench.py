@@ -2,7 +2,7 @@
 
     python experiments/batch_cost_bench.py --out runs/batch_cost.json [--agents hac,cohac] [--batches 100,200,400,800]
 
-For each agent of the main preset and each `hac.batch_size`, `hac_learning.learn_runs` of the preset's 3 runs on
+For each agent of the main preset and each `hac.batch_size`, `hac.learning.learn_runs` of the preset's 3 runs on
 full random rings (every module trains: the dearest case; `--one-module` for one module per run), `--updates`
 update steps per call, jitted once per batch size; then the calls alternate over batch sizes, `--reps` times.
 Reported: CPU seconds of this process (every thread) per update step (all levels, all runs), min and median, and
@@ -21,7 +21,11 @@ import jax
 import jax.numpy as jnp
 from module_update_bench import random_rings
 
-from cohac_jax import bench, hac_learning, presets, protocol, results
+from cohac_jax import results
+from cohac_jax.bench import training as bench
+from cohac_jax.experiment import presets
+from cohac_jax.experiment import programs as protocol
+from cohac_jax.hac import learning as hac_learning
 
 
 def _setup(agent_name: str, batch: int, updates: int, one_module: bool):

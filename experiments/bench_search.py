@@ -3,7 +3,7 @@
 For each batch size B, one search of B trials (the first batch: compiles), then more batches on the same
 study (steady state: the compiled programs are reused). Every batch is one population of B settings x the
 seeds; the config is the same for every B: `tune_detector.py`'s shrunk quick-preset cohac, with 40 training
-episodes. `init s` is the part of a steady batch spent building the initial state (`protocol.init_state`).
+episodes. `init s` is the part of a steady batch spent building the initial state (`experiment.programs.init_state`).
 
     python experiments/bench_search.py                       # B = 1, 8, 32; 2 seeds per trial
     python experiments/bench_search.py --batch-sizes 1,8 --episodes 20 --json runs/bench_search.json
@@ -21,7 +21,8 @@ import jax
 import optuna
 
 import cohac_jax
-from cohac_jax import protocol_loop  # `protocol.run` lives there and calls its init_state
+from cohac_jax.experiment import loop as protocol_loop  # `experiment.loop.run` lives there and calls its init_state
+from cohac_jax.experiment import programs
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from tune_detector import SPACE, base_config  # noqa: E402
@@ -29,7 +30,7 @@ from tune_detector import SPACE, base_config  # noqa: E402
 
 def bench(base: cohac_jax.Config, batch: int, steady_batches: int, seeds: tuple[int, ...]) -> dict:
     init_times: list[float] = []
-    real_init = protocol_loop.init_state
+    real_init = programs.init_state
 
     def timed_init(agent, cfg):
         t = time.perf_counter()

@@ -14,7 +14,7 @@ import os
 import time
 
 import cohac_jax
-from cohac_jax.bench import workload_config
+from cohac_jax.bench.training import workload_config
 from cohac_jax.results import atomic_write_json
 
 

@@ -12,7 +12,7 @@ import json
 import os
 import time
 
-from cohac_jax import bench as B
+from cohac_jax.bench import training as B
 from cohac_jax.results import atomic_write_json
 
 

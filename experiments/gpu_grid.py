@@ -29,7 +29,8 @@ import subprocess
 import sys
 import time
 
-from cohac_jax import grid
+from cohac_jax.grid import driver as grid
+from cohac_jax.grid import plan
 
 
 def mps_start() -> dict | None:
@@ -51,7 +52,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--ret", required=True, help="folder whose files come back from the device ($OUT)")
     ap.add_argument("--out", default="/tmp/grid", help="where the grid runs (its checkpoint-free results)")
-    ap.add_argument("--presets", default=",".join(grid.PENDULUM_GRID))
+    ap.add_argument("--presets", default=",".join(plan.PENDULUM_GRID))
     ap.add_argument("--agents", default="", help="only these run labels of the presets (comma-separated)")
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--episodes", type=int, default=None, help="default: the presets' (3000)")
@@ -71,7 +72,7 @@ def main() -> None:
     a = ap.parse_args()
     mps = mps_start() if a.mps else None
     names = tuple(p + ("-smoke" if a.smoke else "") for p in a.presets.split(",") if p)
-    spec = grid.Spec(names, a.seeds, a.episodes, tuple(a.sets), tuple(x for x in a.agents.split(",") if x))
+    spec = plan.Spec(names, a.seeds, a.episodes, tuple(a.sets), tuple(x for x in a.agents.split(",") if x))
     os.makedirs(a.ret, exist_ok=True)
     archive = os.path.join(a.ret, "grid.tar.gz")
     t = time.time()

@@ -4,7 +4,7 @@
 
 Items, each written to DIR as it finishes (a killed call keeps what it measured):
   hlo.json        op counts of the optimized HLO of one training chunk, per while-loop body
-                  (`bench.hlo_stats`: what becomes kernels on a GPU)
+                  (`bench.training.hlo_stats`: what becomes kernels on a GPU)
   trace.json.gz   a perfetto trace of one steady-state training chunk of one run (`jax.profiler`)
   precision.json  the 64-run thesis workload's chunk under each `JAX_DEFAULT_MATMUL_PRECISION`, one
                   process each, as ratios to the default
@@ -24,7 +24,7 @@ import time
 
 CHILD = """
 import json, sys
-from cohac_jax import bench as B
+from cohac_jax.bench import training as B
 r = B.bench_training(sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), update_share=False)
 print("RECORD " + json.dumps(r))
 """
@@ -38,7 +38,7 @@ def _write(path: str, obj) -> None:
 
 
 def hlo_item(out: str, runs: int, episodes: int) -> None:
-    from cohac_jax import bench as B
+    from cohac_jax.bench import training as B
 
     t = time.time()
     stats = B.hlo_stats(B.workload_config("thesis-pendulum", runs, episodes))
@@ -51,8 +51,8 @@ def trace_item(out: str, episodes: int) -> None:
     import jax
     import jax.numpy as jnp
 
-    from cohac_jax import bench as B
-    from cohac_jax import protocol
+    from cohac_jax.bench import training as B
+    from cohac_jax.experiment import programs as protocol
 
     cfg = B.workload_config("thesis-pendulum", 1, episodes)
     agent = protocol.build_agent(cfg)

@@ -21,8 +21,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cohac_jax import hac as H
 from cohac_jax.config import EnvConfig, HacConfig, TrainConfig
+from cohac_jax.hac import episode as H
+from cohac_jax.hac import structure
 
 
 def atomic_json(path: str, obj: dict) -> None:
@@ -54,7 +55,7 @@ def main(argv: list[str] | None = None) -> dict:
     )
     hac = H.setup(cfg)
     seeds = list(range(args.seeds))
-    state = jax.vmap(lambda s: H.init_train_state(hac, jax.random.PRNGKey(s)))(jnp.asarray(seeds))
+    state = jax.vmap(lambda s: structure.init_train_state(hac, jax.random.PRNGKey(s)))(jnp.asarray(seeds))
     modes_train = jnp.zeros((len(seeds), args.test_every), jnp.int32)
     modes_test = jnp.zeros((len(seeds),), jnp.int32)
 
@@ -72,7 +73,7 @@ def main(argv: list[str] | None = None) -> dict:
         "test_every": args.test_every,
         "test_episodes": args.test_episodes,
         "levels": args.levels,
-        "matmul_precision": H.matmul_precision(cfg.hac),
+        "matmul_precision": structure.matmul_precision(cfg.hac),
         "config": cfg.to_dict(),
         "compile_s": round(compile_s, 2),
         "command": "python " + " ".join(shlex.quote(a) for a in [sys.argv[0], *(argv or sys.argv[1:])]),

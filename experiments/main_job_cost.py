@@ -18,8 +18,8 @@ import time
 import jax
 import numpy as np
 
-from cohac_jax import presets
-from cohac_jax import protocol as P
+from cohac_jax.experiment import presets
+from cohac_jax.experiment import programs as P
 
 
 def _load() -> str:
@@ -39,7 +39,7 @@ def measure(preset: str, agent: str, seeds: int, episodes: int, overrides: list[
         return out
 
     built = P.build_agent(cfg)
-    # committed like `protocol.run`'s state (`shard`): else the second chunk compiles again for a committed one
+    # committed like `experiment.loop.run`'s state (`shard`): else the second chunk compiles again for a committed one
     state = timed("init", lambda: jax.block_until_ready(P.shard(P.init_state(built, cfg), None)))
     modes = P.training_modes(cfg)
     for i in range(2):

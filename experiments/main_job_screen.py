@@ -14,8 +14,7 @@ import argparse
 import json
 import time
 
-from cohac_jax import presets
-from cohac_jax import protocol as P
+from cohac_jax.experiment import loop, presets
 
 
 def main() -> None:
@@ -43,7 +42,7 @@ def main() -> None:
     else:
         cfg = cfg.replace(hac=cfg.hac.replace(actor_lr=lrs[0], critic_lr=lrs[0]))
     t0, c0 = time.time(), time.process_time()
-    r = P.run(cfg, out=a.out, progress=False, checkpoint=False)
+    r = loop.run(cfg, out=a.out, progress=False, checkpoint=False)
     t = r["tests"]
     keys = (["setting"] if "setting" in t else []) + ["after_episodes", "mode"]
     print(t.groupby(keys)["success"].mean().unstack("mode").round(2).to_string())

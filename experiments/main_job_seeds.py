@@ -20,8 +20,8 @@ import subprocess
 import sys
 import time
 
-from cohac_jax import main_job, presets
 from cohac_jax import metrics as M
+from cohac_jax.experiment import main_job, presets
 from cohac_jax.results import atomic_write_json, atomic_write_text, load
 
 

@@ -4,7 +4,8 @@
 #
 #   nohup nice -n 10 bash experiments/make_run_cost.sh OUTDIR REV... > OUTDIR.log 2>&1 &
 #
-# Per revision: `git archive` of its src and experiments/presets into OUTDIR/<rev>, then `python -m cohac_jax.cli run
+# Per revision: `git archive` of its src (and experiments/presets, where the presets lived before they became package
+# data) into OUTDIR/<rev>, then `python -m cohac_jax.cli run
 # --no-progress` with that tree on PYTHONPATH and an empty JAX_COMPILATION_CACHE_DIR, under /usr/bin/time: the user
 # and system CPU seconds of the whole process tree (the three agents' processes) and the wall time, as one line
 # "<rev> TIME user U sys S wall W" in OUTDIR/<rev>/run.log and in the log. PYTHON (default: .venv/bin/python).
@@ -14,7 +15,8 @@ cd "$(dirname "$0")/.."
 py=${PYTHON:-$PWD/.venv/bin/python}
 for rev in "$@"; do
   d=$out/$rev; rm -rf "$d"; mkdir -p "$d"
-  git archive "$rev" src experiments/presets | tar -x -C "$d"
+  paths=src; git cat-file -e "$rev:experiments/presets" 2>/dev/null && paths="src experiments/presets"
+  git archive "$rev" $paths | tar -x -C "$d"
   echo "== $rev start $(date -u +%T) load $(cut -d' ' -f1 /proc/loadavg)"
   PYTHONPATH=$PWD/$d/src JAX_COMPILATION_CACHE_DIR=$(mktemp -d) /usr/bin/time -f "$rev TIME user %U sys %S wall %e" \
     "$py" -m cohac_jax.cli run --out "$d/out" --no-progress > "$d/run.log" 2>&1

@@ -76,8 +76,7 @@ def pendulum_extremes(actions: int) -> list[dict]:
     import jax
     import jax.numpy as jnp
 
-    from cohac_jax.envs import Pendulum
-    from cohac_jax.envs.pendulum import PendulumParams
+    from cohac_jax.envs.pendulum import Pendulum, PendulumParams
 
     env, out = Pendulum(), []
     for length, gravity, mass in ((0.01, 100.0, 0.01), (0.01, 100.0, 1000.0), (10.0, 0.0, 0.01), (0.001, 100.0, 1.0)):

@@ -1,4 +1,4 @@
-"""A moduled level's updates: every module computed and masked (main's `hac_learning`) against only the modules that
+"""A moduled level's updates: every module computed and masked (main's `hac.learning`) against only the modules that
 train (this tree's), in one process, on the main job's agent.
 
     python experiments/module_update_bench.py --out runs/module_update_bench.json [--agent cohac] [--reps 5]
@@ -7,8 +7,8 @@ train (this tree's), in one process, on the main job's agent.
 The old form is `hac_learning.py` as git revision `--base` has it, loaded as a module of its own. Two measurements:
 - `learn` alone (3 runs of the main preset's agent, full random rings): one module trains per run (an episode
   in one mode) and both train (an episode with a detector switch inside it);
-- a whole training chunk (`protocol.train_chunk`, `--chunk-episodes` episodes, mode 0) from the same warm state
-  (one chunk after init, so the rings hold batches).
+- a whole training chunk (`experiment.programs.train_chunk`, `--chunk-episodes` episodes, mode 0) from the same
+  warm state (one chunk after init, so the rings hold batches).
 Each pair is compared leaf by leaf (they must be equal), then timed alternately, `--reps` times; CPU seconds of
 this process (every thread) per call, min and median, and the old / new ratio.
 """
@@ -29,7 +29,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cohac_jax import bench, hac, hac_learning, presets, protocol
+from cohac_jax.bench import training as bench
+from cohac_jax.experiment import presets
+from cohac_jax.experiment import programs as protocol
+from cohac_jax.hac import episode as hac
+from cohac_jax.hac import learning as hac_learning
 
 
 def old_learning(rev: str):

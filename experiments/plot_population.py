@@ -15,8 +15,8 @@ import json
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from cohac_jax import plots as P
 from cohac_jax import results as R
+from cohac_jax.plots import data, success
 
 
 def main() -> None:
@@ -43,14 +43,14 @@ def main() -> None:
         if not path:
             raise SystemExit(f"--add {spec!r}: expected LABEL=DIR")
         by_label[label] = R.load(path)
-    n_modes = P._n_modes(cfg)
+    n_modes = data._n_modes(cfg)
     fig = Figure(figsize=(5.2 * (n_modes + 1), 4.0))
     FigureCanvasAgg(fig)
     axes = fig.subplots(1, n_modes + 1)
-    P.success_over_training(axes[0], by_label, marker="o")
+    success.success_over_training(axes[0], by_label, marker="o")
     axes[0].set_title("all modes")
     for m in range(n_modes):
-        P.success_over_training(axes[m + 1], by_label, mode=m, legend=False, marker="o")
+        success.success_over_training(axes[m + 1], by_label, mode=m, legend=False, marker="o")
         axes[m + 1].set_title(f"mode {m}")
     episodes = int(d["train"]["episode"].max()) + 1 if len(d["train"]) else 0
     fig.suptitle(a.title or f"{cfg['agent']}: {len(cfg['seeds'])} seeds, {episodes} training episodes")

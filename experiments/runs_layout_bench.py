@@ -4,12 +4,12 @@ for each run in turn, or the updates under `lax.map` over runs; and where a chun
     python experiments/runs_layout_bench.py --out runs/layout_cohac.json --agent cohac [--reps 3]
         [--chunk-episodes 3] [--preset main] [--variants vmap,apart,map_learn,acting_vmap,acting_apart]
 
-One agent of the preset (its seeds batched as `cohac run` batches them). Every variant is `protocol.train_chunk`
-(`--chunk-episodes` episodes, mode 0), compiled once:
+One agent of the preset (its seeds batched as `cohac run` batches them). Every variant is
+`experiment.programs.train_chunk` (`--chunk-episodes` episodes, mode 0), compiled once:
 - `vmap`: today's program, all runs in one vmap;
 - `apart`: the same program compiled for 1 run, called once per run, one after another (the host slices each run's
   state off the batched one and stacks them back);
-- `map_learn`: the runs' minibatch updates (`hac.learn_runs`) under `lax.map` over runs instead of a vmap, the
+- `map_learn`: the runs' minibatch updates (`hac.learning.learn_runs`) under `lax.map` over runs instead of a vmap, the
   acting still vmapped;
 - `acting_vmap` / `acting_apart`: `vmap` / `apart` with the updates left out (`learn_runs` returns the agent
   unchanged): what collecting, hindsight and storing cost; a chunk's learning is the rest.
@@ -32,13 +32,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cohac_jax import bench, hac, hac_learning, presets, protocol
+from cohac_jax.bench import training as bench
+from cohac_jax.experiment import presets
+from cohac_jax.experiment import programs as protocol
+from cohac_jax.hac import episode as hac
+from cohac_jax.hac import learning as hac_learning
 
 VARIANTS = ("vmap", "apart", "map_learn", "acting_vmap", "acting_apart")
 
 
 def learn_runs_map(h, agent, trains, keys, n_updates=None):
-    """`hac_learning.learn_runs` with `lax.map` over runs: one run's updates after another, unbatched matmuls."""
+    """`hac.learning.learn_runs` with `lax.map` over runs: one run's updates after another, unbatched matmuls."""
     return jax.lax.map(lambda x: hac_learning.learn(h, *x, n_updates), (agent, trains, keys))
 
 

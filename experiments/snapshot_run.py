@@ -3,7 +3,7 @@
     python experiments/snapshot_run.py RUN_DIR OUT_DIR [--upto EPISODES]
 
 OUT_DIR gets config.json, tests.csv (test phases after at most EPISODES training episodes), report.json and
-report.md (experiments/report_runs.py's rows and table over those phases) and spawns.json: per run, the
+report.md (`cohac_jax.grid.report`'s rows and table over those phases) and spawns.json: per run, the
 episodes at which the detector spawned a module and how many episodes each module was active per block of
 `switch_every` episodes. Checkpoints, train.csv and windows.csv stay behind (large).
 """
@@ -14,14 +14,11 @@ import argparse
 import json
 import os
 import shutil
-import sys
 
 import numpy as np
 
 from cohac_jax import results as R
-
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import report_runs  # noqa: E402
+from cohac_jax.grid import report as report_runs
 
 
 def spawns(d: dict, upto: int) -> dict:

@@ -23,7 +23,7 @@ import jax
 import optuna
 
 import cohac_jax
-from cohac_jax.search import report
+from cohac_jax.tune.study import report
 
 SPACE = {
     "detector.alpha": (0.002, 0.2, "log"),  # per-step smoothing of lambda

@@ -1,6 +1,6 @@
-"""One level's minibatch update alone (`bench.bench_update_roofline`: the reference workload's bottom level, a scan of
-200 updates on a full random ring, the raveled form `learn` carries) timed in CPU-s of this process instead of wall
-seconds, to set beside the CPU-us per update, level and run inside the main job's chunk (`runs_layout_bench.py`).
+"""One level's minibatch update alone (`bench.training.bench_update_roofline`: the reference workload's bottom level, a
+scan of 200 updates on a full random ring, the raveled form `learn` carries) timed in CPU-s of this process instead of
+wall seconds, to set beside the CPU-us per update, level and run inside the main job's chunk (`runs_layout_bench.py`).
 
     python experiments/update_cpu_calibration.py
 
@@ -13,7 +13,7 @@ import json
 import os
 import time
 
-from cohac_jax import bench
+from cohac_jax.bench import training as bench
 
 
 def main() -> None:

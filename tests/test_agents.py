@@ -4,12 +4,12 @@ import jax
 import numpy as np
 import pytest
 
-from cohac_jax import presets, protocol
-from cohac_jax.agents import AGENTS, make_agent
 from cohac_jax.config import ConfigError, EnvConfig, HacConfig
-from cohac_jax.detector import DetectorConfig
+from cohac_jax.detector.config import DetectorConfig
 from cohac_jax.envs import make_env
-from cohac_jax.protocol import ExperimentConfig, ProtocolConfig
+from cohac_jax.experiment import loop, presets
+from cohac_jax.experiment.agents import AGENTS, make_agent
+from cohac_jax.experiment.config import ExperimentConfig, ProtocolConfig
 
 TINY_HAC = HacConfig(levels=2, horizon=6, hidden=(16,), batch_size=32, updates_per_episode=2, buffer_episodes=3)
 # the main job's smoke config (4 episodes of 40 actions, 2 seeds, a test phase every 2 episodes): its cohac, hac and
@@ -24,7 +24,7 @@ def tiny(agent: str, **kw) -> ExperimentConfig:
 
 @pytest.mark.parametrize("agent", AGENTS)
 def test_every_agent_trains_tests_and_checkpoints(agent, tmp_path):
-    res = protocol.run(tiny(agent), out=str(tmp_path), progress=False)
+    res = loop.run(tiny(agent), out=str(tmp_path), progress=False)
     train, tests = res["train"], res["tests"]
     assert len(train) == 4 * 2 and len(tests) == 2 * 2 * 2  # episodes x seeds; phases x modes x seeds
     losses = train[[c for c in train if c.startswith("critic_loss_")]].to_numpy()
@@ -79,7 +79,7 @@ def test_cohac_detector_finds_the_two_pendulum_modes():
         protocol=ProtocolConfig(episodes=24, test_every=24, test_episodes_per_mode=0, chunk_episodes=24),
         seeds=(0, 1),
     )
-    res = protocol.run(cfg, progress=False)
+    res = loop.run(cfg, progress=False)
     acc = res["summary"]["detector_matched_accuracy"]["per_seed"]
     assert min(acc) >= 0.75 and np.mean(acc) >= 0.8, acc
     assert res["summary"]["modules_used"] == [2, 2]

@@ -14,8 +14,9 @@ import mujoco
 import numpy as np
 import pytest
 
-from cohac_jax.envs import make_env, mode_params
+from cohac_jax.envs import make_env
 from cohac_jax.envs.ant_reacher import INIT_JOINTS, MIN_START_GOAL_DIST, WALLS, AntReacher
+from cohac_jax.envs.base import mode_params
 
 
 @pytest.fixture(scope="module")

@@ -6,8 +6,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from cohac_jax import ant_streams
-from cohac_jax.detector_bench import StreamSpec, make_stream
+from cohac_jax.bench import ant_streams
+from cohac_jax.bench.streams import StreamSpec, make_stream
 from cohac_jax.envs import make_env
 
 

@@ -33,7 +33,7 @@ def test_population_equals_each_setting_alone():
     ]
     pop = cohac_jax.train(cfg, population=population)
     # another population of the same shapes reuses the compiled programs
-    from cohac_jax import protocol
+    from cohac_jax.experiment import programs as protocol
 
     programs = (protocol.train_chunk, protocol.test_phase, protocol._init_runs)
     compiled = [f._cache_size() for f in programs]
@@ -77,7 +77,7 @@ def test_population_with_shape_changing_fields_runs_one_program_per_group():
     preset's own: that group and setting 2 alone reuse the programs of the test above."""
     import numpy as np
 
-    from cohac_jax import protocol
+    from cohac_jax.experiment import programs as protocol
 
     cfg = cohac_jax.presets.get("quick-smoke").runs[0][1].replace(seeds=(0, 1))
     population = [

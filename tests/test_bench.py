@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from cohac_jax import bench
+from cohac_jax.bench import training as bench
 
 
 def test_update_roofline_counts_flops_and_times_both_sides():
@@ -68,7 +68,7 @@ def test_cli_hlo_stats_prints_the_step_loop(tmp_path):
 
     from typer.testing import CliRunner
 
-    from cohac_jax.cli import app
+    from cohac_jax.cli.main import app
 
     out = tmp_path / "hlo.json"
     args = ["bench", "--workload", "reference-pendulum", "--runs", "1", "--episodes", "1", "--hlo-stats"]
@@ -89,7 +89,7 @@ def test_cli_bench_writes_records_with_the_documented_keys(tmp_path):
 
     from typer.testing import CliRunner
 
-    from cohac_jax.cli import app
+    from cohac_jax.cli.main import app
 
     runner = CliRunner()
     out = tmp_path / "bench.json"

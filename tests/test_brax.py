@@ -15,14 +15,14 @@ from brax.envs import training as brax_training
 from brax.envs.base import Env as BraxEnv
 from typer.testing import CliRunner
 
-from cohac_jax import brax_baselines as B
-from cohac_jax import presets, protocol
 from cohac_jax import results as R
-from cohac_jax.cli import app
+from cohac_jax.cli.main import app
 from cohac_jax.config import ConfigError, EnvConfig
 from cohac_jax.envs.brax_env import PhaseEnv, brax_env, training_wrap
 from cohac_jax.envs.pendulum import PendulumState
-from cohac_jax.protocol import ProtocolConfig
+from cohac_jax.experiment import brax_agents as B
+from cohac_jax.experiment import config, loop, presets
+from cohac_jax.experiment.config import ProtocolConfig
 
 runner = CliRunner()
 
@@ -151,7 +151,7 @@ def smoke(tmp_path_factory):
 def _protocol_columns() -> list[str]:
     m = {"success": np.zeros((2, 1, 1)), "length": np.zeros((2, 1, 1))}
     rows = R.test_rows(m, (0,), 0, 0, 0)
-    return list(protocol._with_setting(rows, protocol.ExperimentConfig(seeds=(0,))).columns)
+    return list(loop._with_setting(rows, config.ExperimentConfig(seeds=(0,))).columns)
 
 
 @pytest.mark.slow
@@ -182,13 +182,8 @@ def test_baselines_figure_and_report_take_the_runs(smoke):
 
     paths = plots.draw_all(out, os.path.join(out, "figures"))
     assert [os.path.basename(p) for p in paths] == ["fig_baselines.png"] and os.path.getsize(paths[0]) > 10_000
-    import importlib.util
+    from cohac_jax.grid import report as rr
 
-    spec = importlib.util.spec_from_file_location(
-        "report_runs", os.path.join(os.path.dirname(__file__), "..", "experiments", "report_runs.py")
-    )
-    rr = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(rr)
     rows = rr.rows(out)
     assert {r["agent"] for r in rows} == {"brax_sac", "brax_ppo"} and all("final_success" in r for r in rows)
 
@@ -200,14 +195,14 @@ def test_a_resumed_run_keeps_finished_seeds_and_retrains_the_rest_identically(sm
     full = pd.read_csv(os.path.join(d, "tests.csv"))
     R.atomic_write_text(os.path.join(d, "tests.csv"), full[full["run"] == 0].to_csv(index=False))  # seed 1 lost
     cfg = dict(presets.get("baselines-smoke").runs)["brax_sac_pendulum"]
-    with pytest.raises(protocol.RunDirError):
+    with pytest.raises(loop.RunDirError):
         B.run(cfg, out=d, progress=False)
     res = B.run(cfg, out=d, resume=True, progress=False)  # seed 0 kept, seed 1 trained again
     pd.testing.assert_frame_equal(res["tests"].reset_index(drop=True), full, check_dtype=False)
 
 
 def test_episode_counted_runs_get_env_steps_from_their_training_lengths():
-    from cohac_jax.step_figure import env_steps_of
+    from cohac_jax.plots.step_figure import env_steps_of
 
     train = pd.DataFrame({"run": [0] * 4 + [1] * 4, "episode": [0, 1, 2, 3] * 2, "length": [3, 5, 2, 4, 1, 1, 1, 1]})
     tests = pd.DataFrame({"run": [0, 0, 1, 1], "after_episodes": [2, 4, 2, 4], "mode": 0, "success": 0.5})

@@ -7,7 +7,7 @@ import pandas as pd
 import pytest
 from typer.testing import CliRunner
 
-from cohac_jax.cli import app
+from cohac_jax.cli.main import app
 
 runner = CliRunner()
 

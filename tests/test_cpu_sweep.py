@@ -2,10 +2,8 @@
 tables and figures."""
 
 import dataclasses
-import importlib.util
 import json
 import os
-import pathlib
 import shutil
 import tomllib
 
@@ -13,9 +11,11 @@ import numpy as np
 import pandas as pd
 from typer.testing import CliRunner
 
-from cohac_jax import cpu_sweep, presets, protocol
-from cohac_jax.cli import app
-from cohac_jax.detector import DetectorConfig
+from cohac_jax.cli.main import app
+from cohac_jax.detector.config import DetectorConfig
+from cohac_jax.experiment import loop, presets
+from cohac_jax.experiment import programs as protocol
+from cohac_jax.grid import claims, cpu_sweep
 
 CPU = [f"{n}-cpu" for n in ("fig5_3", "fig5_5", "fig5_6", "fig5_9", "fig5_11", "fig5_12", "fig5_13", "fig5_14")]
 
@@ -64,7 +64,7 @@ def test_a_detector_free_run_does_not_read_the_detector_section():
     assert cfg.agent == "hac" and len(cfg.seeds) == 2
     other = cfg.replace(detector=cfg.detector.replace(max_modules=3, window=60, lr=0.1))
     assert cpu_sweep.job_key(cfg) == cpu_sweep.job_key(other)
-    a, b = protocol.run(cfg, progress=False), protocol.run(other, progress=False)
+    a, b = loop.run(cfg, progress=False), loop.run(other, progress=False)
     for t in ("train", "tests"):
         pd.testing.assert_frame_equal(a[t], b[t])
     cohac = cfg.replace(agent="cohac")  # a detector agent's key does see its detector
@@ -132,7 +132,7 @@ def test_sweep_trains_a_shared_agent_once_collects_and_resumes(tmp_path, monkeyp
     (pdir / "other.toml").write_text(TINY.format(figure="", modules=3))
     (pdir / "fig5_5.toml").write_text(TINY.format(figure="5.5", modules=2))
     # a second sweep of the same directory is refused while one runs
-    lock = protocol._lock(str(out))
+    lock = loop._lock(str(out))
     res = runner.invoke(app, args)
     lock.close()
     assert res.exit_code == 2 and "locked" in res.output
@@ -140,16 +140,7 @@ def test_sweep_trains_a_shared_agent_once_collects_and_resumes(tmp_path, monkeyp
     assert res.exit_code == 2 and "unknown presets" in res.output
 
 
-def _claims_script():
-    path = pathlib.Path(__file__).resolve().parents[1] / "experiments" / "cpu_claims.py"
-    spec = importlib.util.spec_from_file_location("cpu_claims", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 def test_the_forgetting_measure_sees_a_jump_at_the_mode_changes_and_none_without():
-    claims = _claims_script()
     episodes, runs, every = 400, 3, 100
     ep = np.tile(np.arange(episodes), runs)
     flat = pd.DataFrame({"run": np.repeat(np.arange(runs), episodes), "episode": ep, "length": 50.0 + 0 * ep})

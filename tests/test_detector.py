@@ -10,7 +10,8 @@ import pytest
 from scipy.optimize import linear_sum_assignment
 
 from cohac_jax.config import ConfigError
-from cohac_jax.detector import Detector, DetectorConfig
+from cohac_jax.detector.config import DetectorConfig
+from cohac_jax.detector.tracker import Detector
 
 # Three clearly different modes: mode 1 is mode 0 with the action's sign flipped (as the pendulum's torque_sign
 # modes), mode 2 has another A and B. All A have spectral radius < 1, so the driven state stays bounded.

@@ -8,8 +8,9 @@ from test_detector import A0, B0, UNKNOWN, matched, simulate, stream
 
 from cohac_jax.checkpoint import fingerprint
 from cohac_jax.config import ConfigError
-from cohac_jax.detector import Detector, DetectorConfig
-from cohac_jax.detector_action import control_mismatch
+from cohac_jax.detector.action import control_mismatch
+from cohac_jax.detector.config import DetectorConfig
+from cohac_jax.detector.tracker import Detector
 
 
 def test_mismatch_is_zero_for_the_right_action_response_and_one_for_the_flipped_sign():

@@ -5,9 +5,10 @@ import json
 import numpy as np
 import pytest
 
-from cohac_jax import detector_bench as B
+from cohac_jax.bench import detector as B
+from cohac_jax.bench import streams
 from cohac_jax.config import ConfigError
-from cohac_jax.detector import DetectorConfig
+from cohac_jax.detector.config import DetectorConfig
 
 
 def test_seed_metrics_on_hand_made_traces():
@@ -30,11 +31,11 @@ def test_seed_metrics_on_hand_made_traces():
 
 def test_bad_input_names_the_field():
     with pytest.raises(ConfigError, match="policy"):
-        B.StreamSpec(policy="expert")
+        streams.StreamSpec(policy="expert")
     with pytest.raises(ConfigError, match="policy_dir"):
-        B.StreamSpec(policy="trained")
+        streams.StreamSpec(policy="trained")
     with pytest.raises(ConfigError, match="ENV/MODES:POLICY"):
-        B.StreamSpec.parse("pendulum:random")
+        streams.StreamSpec.parse("pendulum:random")
     with pytest.raises(ConfigError, match="FIELD=VALUE"):
         B.parse_setting("x:nonsense=1")
     assert B.parse_seeds("3-5") == (3, 4, 5)
@@ -42,10 +43,10 @@ def test_bad_input_names_the_field():
 
 def test_stream_keys_name_the_cached_files():
     """The stream cache's file names: the committed benchmark's streams keep their keys (cached streams are reused),
-    and the stream stage's names are the same objects from `detector_bench` as from `detector_streams`."""
-    from cohac_jax import detector_streams as DS
+    and the stream stage's names are the same objects from `bench.detector` as from `bench.streams`."""
+    from cohac_jax.bench import streams as DS
 
-    assert (B.StreamSpec, B.Stream, B.make_stream, B.load_policy) == (
+    assert (DS.StreamSpec, DS.Stream, DS.make_stream, DS.load_policy) == (
         DS.StreamSpec,
         DS.Stream,
         DS.make_stream,
@@ -63,7 +64,7 @@ def test_stream_keys_name_the_cached_files():
 
 
 def test_tiny_benchmark_end_to_end(tmp_path):
-    spec = B.StreamSpec(policy="scripted", switch_every=2, blocks=3, max_actions=100)
+    spec = streams.StreamSpec(policy="scripted", switch_every=2, blocks=3, max_actions=100)
     tiny = DetectorConfig(window=50, batch_size=10, warmup_windows=2)
     recs = B.run([spec], {"defaults": tiny}, seeds=(0, 1), arms=("known",), cache_dir=str(tmp_path), log=lambda s: None)
     (r,) = recs
@@ -89,8 +90,8 @@ def test_tiny_benchmark_end_to_end(tmp_path):
     assert 0.5 <= r["matched_accuracy"] <= 1.0  # Hungarian matching never scores below the majority mode share
     json.dumps(recs)  # the --json records are plain JSON
     # the stream came from the cache the second time, and is the same
-    a = B.make_stream(spec, (0, 1), str(tmp_path))
-    b = B.make_stream(spec, (0, 1), None)
+    a = streams.make_stream(spec, (0, 1), str(tmp_path))
+    b = streams.make_stream(spec, (0, 1), None)
     assert len(list(tmp_path.glob("*.npz"))) == 2
     np.testing.assert_array_equal(a.obs, b.obs)
     np.testing.assert_array_equal(a.mode, b.mode)
@@ -102,10 +103,11 @@ def test_episode_end_closes_the_window_in_training_episodes():
     benchmark's `end` steps stand for); a 30-step episode never fills a 50-step window by itself."""
     import jax
 
-    from cohac_jax import hac as H
-    from cohac_jax.agents import make_agent
     from cohac_jax.config import HacConfig
-    from cohac_jax.envs import Pendulum, mode_params
+    from cohac_jax.envs.base import mode_params
+    from cohac_jax.envs.pendulum import Pendulum
+    from cohac_jax.experiment.agents import make_agent
+    from cohac_jax.hac import acting
 
     env = Pendulum(max_actions=30)
     det = DetectorConfig(window=50, batch_size=10, warmup_windows=0, close_at_episode_end=True)
@@ -113,7 +115,7 @@ def test_episode_end_closes_the_window_in_training_episodes():
     state = jax.vmap(agent.init)(jax.random.split(jax.random.PRNGKey(0), 1))
     params = jax.vmap(lambda m: mode_params(env.mode_table("torque_sign"), m))(np.zeros(1, np.int32))
     ep = jax.jit(
-        lambda s, p, k: H.collect(agent.hac, s.agent, p, k, True, tracker=agent.detector, tracker_state=s.tracker)
+        lambda s, p, k: acting.collect(agent.hac, s.agent, p, k, True, tracker=agent.detector, tracker_state=s.tracker)
     )(state, params, jax.random.split(jax.random.PRNGKey(1), 1))
     assert int(ep.n_windows[0]) == 1 and int(ep.tracker.n_windows[0]) == 1
     assert int(ep.tracker.window.count[0]) == 0  # emptied

@@ -10,11 +10,12 @@ import pandas as pd
 import pytest
 from test_detector import stream as linear_stream  # switching linear systems x' = A_m x + B_m a + noise
 
-from cohac_jax import protocol
 from cohac_jax.config import ConfigError, EnvConfig, HacConfig
-from cohac_jax.detector import DetectorConfig
-from cohac_jax.detector_cusum import CusumDetector, CusumHyper, new_mode_theta, threshold
-from cohac_jax.protocol import ExperimentConfig, ProtocolConfig
+from cohac_jax.detector.config import DetectorConfig
+from cohac_jax.detector.cusum import CusumDetector, CusumHyper, new_mode_theta, threshold
+from cohac_jax.experiment import loop
+from cohac_jax.experiment import programs as protocol
+from cohac_jax.experiment.config import ExperimentConfig, ProtocolConfig
 
 WINDOW, WARMUP, BLOCK, BLOCKS = 250, 8, 2000, 6
 T = BLOCK * BLOCKS
@@ -142,7 +143,7 @@ def test_cohac_trains_with_it_and_resumes_from_a_checkpoint(tmp_path):
     cfg = _tiny()
     agent = protocol.build_agent(cfg)
     assert isinstance(agent.detector, CusumDetector)
-    ref = protocol.run(cfg, out=str(tmp_path / "ref"), progress=False)
+    ref = loop.run(cfg, out=str(tmp_path / "ref"), progress=False)
     h = np.asarray(ref["state"].tracker.hp.h)
     assert h[0] == pytest.approx(threshold(3, 1e-5)) and h[1] == pytest.approx(threshold(3, 0.3))
     w = ref["windows"]
@@ -155,8 +156,8 @@ def test_cohac_trains_with_it_and_resumes_from_a_checkpoint(tmp_path):
 
     out = str(tmp_path / "cut")
     with pytest.raises(KeyboardInterrupt):
-        protocol.run(cfg, out=out, progress=False, on_chunk=stop)
-    res = protocol.run(cfg, out=out, resume=True, progress=False)
+        loop.run(cfg, out=out, progress=False, on_chunk=stop)
+    res = loop.run(cfg, out=out, resume=True, progress=False)
     for table in ("tests", "train", "windows"):
         pd.testing.assert_frame_equal(
             ref[table].reset_index(drop=True), res[table].reset_index(drop=True), check_dtype=False

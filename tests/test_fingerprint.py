@@ -1,9 +1,9 @@
 """Fingerprints are what resumes and `cohac sweep --cpu`'s job keys compare: none may change silently.
 
 `tests/data/preset_fingerprints.json` holds, for every preset's every run, `fingerprint(cfg.to_dict())` and the
-fingerprint of its canonical config (`agents.canonical`, what `cohac grid` and the CPU sweep key on), as main's code
-computed them before `checkpoint.NEUTRAL_FIELDS` existed. A change to a preset or a config field that alters one is
-deliberate: regenerate with `python tests/test_fingerprint.py --write` and say so in the commit.
+fingerprint of its canonical config (`experiment.agents.canonical`, what `cohac grid` and the CPU sweep key on), as
+main's code computed them before `checkpoint.NEUTRAL_FIELDS` existed. A change to a preset or a config field that
+alters one is deliberate: regenerate with `python tests/test_fingerprint.py --write` and say so in the commit.
 """
 
 from __future__ import annotations
@@ -14,10 +14,11 @@ from pathlib import Path
 
 import pytest
 
-from cohac_jax import checkpoint, presets
-from cohac_jax.agents import canonical
+from cohac_jax import checkpoint
 from cohac_jax.checkpoint import fingerprint
-from cohac_jax.protocol import ExperimentConfig
+from cohac_jax.experiment import presets
+from cohac_jax.experiment.agents import canonical
+from cohac_jax.experiment.config import ExperimentConfig
 
 GOLDEN = Path(__file__).parent / "data" / "preset_fingerprints.json"
 

@@ -15,9 +15,13 @@ import tarfile
 import pandas as pd
 import pytest
 
-from cohac_jax import agents, grid, grid_worker, protocol
 from cohac_jax.config import ConfigError
-from cohac_jax.protocol import RunDirError
+from cohac_jax.experiment import agents, config, loop
+from cohac_jax.experiment import programs as protocol
+from cohac_jax.experiment.loop import RunDirError
+from cohac_jax.grid import driver as grid
+from cohac_jax.grid import plan, status
+from cohac_jax.grid import worker as grid_worker
 
 TINY = (
     "protocol.episodes=4",
@@ -34,11 +38,11 @@ TINY = (
     "hac.updates_per_episode=2",
     "hac.buffer_episodes=4",
 )
-SPEC = grid.Spec(("fig5_3-smoke", "fig5_5-smoke"), 2, None, TINY, ("hac", "ddpg"))
+SPEC = plan.Spec(("fig5_3-smoke", "fig5_5-smoke"), 2, None, TINY, ("hac", "ddpg"))
 
 
 def test_resolve_trains_a_shared_agent_once():
-    jobs = grid.resolve(grid.Spec(("fig5_3-smoke", "fig5_5-smoke", "fig5_6-smoke", "fig5_11-smoke", "beyond-smoke")))
+    jobs = plan.resolve(plan.Spec(("fig5_3-smoke", "fig5_5-smoke", "fig5_6-smoke", "fig5_11-smoke", "beyond-smoke")))
     uses = {j.name: sorted(f"{m.preset}/{m.label}" for m in j.members) for j in jobs}
     assert uses["fig5_3-smoke-cohac"] == ["beyond-smoke/cohac", "fig5_3-smoke/cohac", "fig5_6-smoke/cohac"]
     assert uses["fig5_3-smoke-hac"] == ["fig5_3-smoke/hac", "fig5_5-smoke/hac"]  # detector section ignored
@@ -53,30 +57,30 @@ def test_detector_free_agents_ignore_the_detector_section():
     """What `canonical` relies on: the built agent (the compiled programs' key, with everything a run's state
     is made from) does not depend on the detector section for agents without a detector. That the tables are
     identical is checked end to end below (fig5_5's hac alone vs the grid's job, fig5_3's config)."""
-    base = protocol.ExperimentConfig(agent="hac")
+    base = config.ExperimentConfig(agent="hac")
     for agent in agents.DETECTORLESS:
         a = base.replace(agent=agent)
         b = a.replace(detector=a.detector.replace(max_modules=5, window=77, hidden=(9,), phi=0.9))
         assert protocol.build_agent(a) == protocol.build_agent(b), agent
-        assert grid.canonical(a) == grid.canonical(b)
+        assert agents.canonical(a) == agents.canonical(b)
     a = base.replace(agent="cohac")
-    assert grid.canonical(a) == a
+    assert agents.canonical(a) == a
 
 
 @pytest.mark.parametrize(
     "spec, where",
     [
-        (grid.Spec(()), "at least one preset"),
-        (grid.Spec(("fig5_3-smoke", "fig5_3-smoke")), "twice"),
-        (grid.Spec(("nope",)), "unknown preset"),
-        (grid.Spec(("fig5_3-smoke",), agents=("zzz",)), "--agent"),
-        (grid.Spec(("fig5_3-smoke",), seeds=0), "--seeds"),
-        (grid.Spec(("fig5_3-smoke",), overrides=("hac.hidden=-1",)), "fig5_3-smoke"),
+        (plan.Spec(()), "at least one preset"),
+        (plan.Spec(("fig5_3-smoke", "fig5_3-smoke")), "twice"),
+        (plan.Spec(("nope",)), "unknown preset"),
+        (plan.Spec(("fig5_3-smoke",), agents=("zzz",)), "--agent"),
+        (plan.Spec(("fig5_3-smoke",), seeds=0), "--seeds"),
+        (plan.Spec(("fig5_3-smoke",), overrides=("hac.hidden=-1",)), "fig5_3-smoke"),
     ],
 )
 def test_bad_grid_input_fails_before_anything_runs(spec, where):
     with pytest.raises(ConfigError, match=where):
-        grid.resolve(spec)
+        plan.resolve(spec)
 
 
 def test_costs_and_projection():
@@ -86,19 +90,19 @@ def test_costs_and_projection():
         {"kind": "test", "n": 0, "dur": 9.0},
         {"kind": "train", "n": 2, "dur": 4.0},
     ]
-    costs = grid.chunk_costs(recs)
+    costs = status.chunk_costs(recs)
     assert costs == {"train": 1.5, "test": 9.0}
-    chunks = protocol.plan(protocol.ProtocolConfig(episodes=8, test_every=4, chunk_episodes=2))
+    chunks = protocol.plan(config.ProtocolConfig(episodes=8, test_every=4, chunk_episodes=2))
     assert [c.kind for c in chunks] == ["train", "train", "test", "train", "train", "test"]
-    assert grid.remaining_s(chunks, 3, costs) == (1.5 * 4 + 9.0, True)
-    assert grid.remaining_s(chunks, 3, {"train": 1.0, "test": None}) == (4.0, False)
+    assert status.remaining_s(chunks, 3, costs) == (1.5 * 4 + 9.0, True)
+    assert status.remaining_s(chunks, 3, {"train": 1.0, "test": None}) == (4.0, False)
 
 
 def test_progress_line_and_bar_tell_the_same_facts(tmp_path):
     """Both views are built from one `_facts`: done / slowest / projection / failed / cut agree (the bar once
     lacked the jobs cut at the budget)."""
-    jobs = grid.resolve(SPEC)
-    states = [grid._JobState(j, str(tmp_path)) for j in jobs]
+    jobs = plan.resolve(SPEC)
+    states = [status._JobState(j, str(tmp_path)) for j in jobs]
     for i, s in enumerate(states):
         os.makedirs(s.dir, exist_ok=True)
         recs = [{"event": "start", "t": 100.0}]
@@ -111,8 +115,8 @@ def test_progress_line_and_bar_tell_the_same_facts(tmp_path):
             f.write("".join(json.dumps(r) + "\n" for r in recs))
         s.poll()
     states[0].status = "cut"  # as run_grid marks a job it terminated at the budget
-    line = grid._progress_line(states, 100.0, 500.0)
-    done, parts, finish_t = grid._progress_bar(states, 500.0)
+    line = status._progress_line(states, 100.0, 500.0)
+    done, parts, finish_t = status._progress_bar(states, 500.0)
     cut = f"cut at the budget: {[states[0].job.name]}"
     assert cut in line and cut in parts
     assert "jobs done 1/2" in line and "jobs done 1/2" in parts
@@ -124,13 +128,13 @@ def test_progress_line_and_bar_tell_the_same_facts(tmp_path):
 
 
 def test_grid_dir_refuses_another_grid(tmp_path):
-    jobs = grid.resolve(SPEC)
+    jobs = plan.resolve(SPEC)
     grid._prepare(SPEC, jobs, str(tmp_path), resume=False)
     with pytest.raises(RunDirError, match="--resume"):
         grid._prepare(SPEC, jobs, str(tmp_path), resume=False)
-    other = grid.Spec(SPEC.presets, 3, None, SPEC.overrides, SPEC.agents)
+    other = plan.Spec(SPEC.presets, 3, None, SPEC.overrides, SPEC.agents)
     with pytest.raises(RunDirError, match="different grid"):
-        grid._prepare(other, grid.resolve(other), str(tmp_path), resume=True)
+        grid._prepare(other, plan.resolve(other), str(tmp_path), resume=True)
     grid._prepare(SPEC, jobs, str(tmp_path), resume=True)
 
 
@@ -200,9 +204,9 @@ def test_precompiled_programs_are_the_ones_the_workers_run(tiny_grid):
 def test_grid_tables_equal_a_preset_trained_alone(tiny_grid, tmp_path):
     """The grid changes only where and when a program runs: fig5_5's hac trained by itself writes the same."""
     out = tiny_grid[0]
-    cfg = next(m.config for j in grid.resolve(SPEC) for m in j.members if m.preset == "fig5_5-smoke")
-    protocol.run(cfg, out=str(tmp_path / "alone"), progress=False, checkpoint=False)
-    for name in grid.TABLE_FILES:
+    cfg = next(m.config for j in plan.resolve(SPEC) for m in j.members if m.preset == "fig5_5-smoke")
+    loop.run(cfg, out=str(tmp_path / "alone"), progress=False, checkpoint=False)
+    for name in status.TABLE_FILES:
         assert open(tmp_path / "alone" / name).read() == open(os.path.join(out, "fig5_5-smoke", "hac", name)).read()
 
 
@@ -212,8 +216,8 @@ def test_deadline_stops_cleanly_and_resume_finishes(tiny_grid, tmp_path):
     import time
 
     out = str(tmp_path / "g")
-    job = next(j for j in grid.resolve(SPEC) if j.config.agent == "hac")
-    grid._prepare(SPEC, grid.resolve(SPEC), out, resume=False)
+    job = next(j for j in plan.resolve(SPEC) if j.config.agent == "hac")
+    grid._prepare(SPEC, plan.resolve(SPEC), out, resume=False)
     assert grid_worker.run_job(job, out, time.time(), resume=False, checkpoint=True) == "stopped"
     d = os.path.join(out, "_jobs", job.name)
     train = pd.read_csv(os.path.join(d, "train.csv"))

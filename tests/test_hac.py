@@ -5,21 +5,22 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cohac_jax import hac as H
 from cohac_jax import replay
 from cohac_jax.config import ConfigError, EnvConfig, HacConfig, TrainConfig
-from cohac_jax.envs import mode_params, within
+from cohac_jax.envs.base import mode_params, within
 from cohac_jax.envs.pendulum import Pendulum
+from cohac_jax.hac import acting, hindsight, structure
+from cohac_jax.hac import episode as H
 
 TINY = dict(hidden=(16,), batch_size=32, updates_per_episode=2, buffer_episodes=2)
 
 
 def episode(env, cfg, seed=0, train=True):
     """One episode of one run: (core, rows) without the batch axis."""
-    hac = H.build(env, cfg)
-    agent = jax.vmap(lambda k: H.init_agent(hac, k))(jax.random.PRNGKey(seed)[None])
+    hac = structure.build(env, cfg)
+    agent = jax.vmap(lambda k: structure.init_agent(hac, k))(jax.random.PRNGKey(seed)[None])
     params = jax.vmap(lambda m: mode_params(env.mode_table("stationary"), m))(jnp.zeros((1,), jnp.int32))
-    ep = jax.jit(lambda a, p, k: H.collect(hac, a, p, k, train))(agent, params, jax.random.PRNGKey(seed + 1)[None])
+    ep = jax.jit(lambda a, p, k: acting.collect(hac, a, p, k, train))(agent, params, jax.random.PRNGKey(seed + 1)[None])
     core, rows = ep.core, ep.rows
     squeeze = lambda t: jax.tree_util.tree_map(lambda x: x[0], t)
     return hac, squeeze(agent), squeeze(core), squeeze(rows)
@@ -43,11 +44,11 @@ def test_hindsight_action_is_the_subgoal_only_when_reached(thr, reached):
 
 def test_hindsight_goal_relabelling_rewards_and_terminals():
     env = Pendulum(max_actions=4, end_goal_thresholds=(0.1, 0.1))
-    hac = H.build(env, HacConfig(levels=1, horizon=4, her_goals=2, **TINY))
+    hac = structure.build(env, HacConfig(levels=1, horizon=4, her_goals=2, **TINY))
     R = hac.levels[0].max_rows
     assert R == 4
     achieved = jnp.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [3.0, 0.0]])
-    rows = H.Rows(
+    rows = acting.Rows(
         obs=jnp.zeros((R, 3)),
         proposed=jnp.zeros((R, 1)),
         hindsight=jnp.zeros((R, 1)),
@@ -59,7 +60,7 @@ def test_hindsight_goal_relabelling_rewards_and_terminals():
         module=jnp.zeros((R,), jnp.int32),
     )
     for seed in range(5):
-        trans, mask, _ = H.expand(hac, 0, rows, jnp.int32(4), jax.random.PRNGKey(seed))
+        trans, mask, _ = hindsight.expand(hac, 0, rows, jnp.int32(4), jax.random.PRNGKey(seed))
         trans, mask = jax.tree_util.tree_map(np.asarray, trans), np.asarray(mask)
         assert mask.sum() == 4 * 3  # 1 hindsight-action + 2 hindsight-goal copies per row
         hind = slice(0, 4)
@@ -88,7 +89,7 @@ def test_subgoal_testing_penalty(thr, penalties):
     assert n1 == 5  # the top level's H attempts
     # missed subgoals use all 5 level-0 attempts; reached ones end each level-0 call after one step
     assert int(core.n_rows[0]) == (25 if penalties else 5)
-    trans, mask, _ = H.expand(hac, 1, rows[1], core.n_rows[1], jax.random.PRNGKey(0))
+    trans, mask, _ = hindsight.expand(hac, 1, rows[1], core.n_rows[1], jax.random.PRNGKey(0))
     pen = np.asarray(mask) & (np.asarray(trans.reward) == -5.0)
     assert pen.sum() == penalties
     if penalties:
@@ -128,7 +129,7 @@ def test_action_budget_stops_episodes():
 def test_critic_values_and_targets_stay_in_minus_h_to_zero():
     env = Pendulum(max_actions=50)
     cfg = HacConfig(levels=2, horizon=5, **TINY)
-    hac = H.build(env, cfg)
+    hac = structure.build(env, cfg)
     nets = hac.levels[1].nets
     ac = nets.init(jax.random.PRNGKey(0))
     # huge inputs and weights push the pre-activation to both extremes
@@ -141,7 +142,7 @@ def test_critic_values_and_targets_stay_in_minus_h_to_zero():
         assert q.min() >= -5.0 and q.max() <= 0.0
     q0 = np.asarray(nets.q(ac.critic, x[:4] * 0, a[:4] * 0, g[:4] * 0))
     np.testing.assert_allclose(q0, -0.067, atol=0.02)  # HAC's q_init
-    from cohac_jax.ddpg import Transition
+    from cohac_jax.hac.ddpg import Transition
 
     batch = Transition(x, a, jnp.full((256,), -1.0), x, g, jnp.zeros((256,)))
     y = np.asarray(nets.td_target(ac.replace(critic=big), batch, jnp.float32(cfg.gamma)))
@@ -244,7 +245,7 @@ def test_short_training_makes_the_bottom_level_reach_nearby_subgoals_more_often(
         return hit.mean()
 
     first = lambda st, i: jax.tree_util.tree_map(lambda x: x[i, 0], st.agent.levels[0].actor)
-    init = jax.vmap(lambda k: H.init_train_state(hac, jax.random.PRNGKey(k)))(jnp.arange(2))
+    init = jax.vmap(lambda k: structure.init_train_state(hac, jax.random.PRNGKey(k)))(jnp.arange(2))
     trained, _ = H.train(cfg, [0, 1])
     for i in range(2):
         before, after = float(reach_rate(first(init, i))), float(reach_rate(first(trained, i)))

@@ -1,7 +1,7 @@
-"""`hac_learning.learn`'s fast form (raveled Adam, rows drawn before the updates, the train mask after them, a moduled
+"""`hac.learning.learn`'s fast form (raveled Adam, rows drawn before the updates, the train mask after them, a moduled
 level's modules updated only where they train) computes what the plain form computes, bit for bit.
 
-The plain form, `hac_learning.learn_plain` (`learn` before session 7; what `learn` runs for target networks, whose
+The plain form, `hac.learning.learn_plain` (`learn` before session 7; what `learn` runs for target networks, whose
 soft updates the fast forms round differently), here with the DDPG step's own code before session 8 (`plain_update`;
 the library's shares one step with `update_flat` now): per update, each module of every level samples its
 minibatch, updates its params trees with per-leaf Adam, and a module that does not train is masked back after every
@@ -17,11 +17,12 @@ import numpy as np
 import optax
 import pytest
 
-from cohac_jax import hac_learning, protocol
 from cohac_jax.config import EnvConfig, HacConfig
-from cohac_jax.ddpg import ADAM, LevelNets
-from cohac_jax.detector import DetectorConfig
-from cohac_jax.protocol import ExperimentConfig, ProtocolConfig
+from cohac_jax.detector.config import DetectorConfig
+from cohac_jax.experiment import programs as protocol
+from cohac_jax.experiment.config import ExperimentConfig, ProtocolConfig
+from cohac_jax.hac import learning as hac_learning
+from cohac_jax.hac.ddpg import ADAM, LevelNets
 
 
 def config(agent: str, **hac) -> ExperimentConfig:
@@ -36,7 +37,7 @@ def config(agent: str, **hac) -> ExperimentConfig:
 
 
 def plain_update(nets, ac, batch, hp):
-    """`ddpg.LevelNets.update` as it was before session 8 (its own code, beside `update_flat`'s)."""
+    """`hac.ddpg.LevelNets.update` as it was before session 8 (its own code, beside `update_flat`'s)."""
     y = nets.td_target(ac, batch, hp.gamma)
     c_loss, c_grad = jax.value_and_grad(nets.critic_loss)(ac.critic, batch, y)
     c_dir, critic_opt = ADAM.update(c_grad, ac.critic_opt, ac.critic)

@@ -10,9 +10,10 @@ import pytest
 from typer.testing import CliRunner
 
 import cohac_jax
-from cohac_jax import presets
-from cohac_jax.cli import RUN_DEFAULT, app
-from cohac_jax.detector import DetectorConfig
+from cohac_jax.cli.main import app
+from cohac_jax.cli.train import RUN_DEFAULT
+from cohac_jax.detector.config import DetectorConfig
+from cohac_jax.experiment import presets
 
 
 @pytest.fixture(scope="module")

@@ -10,14 +10,18 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from cohac_jax import plots, presets, protocol
-from cohac_jax.agents import AGENTS
 from cohac_jax.checkpoint import fingerprint
 from cohac_jax.config import ConfigError, EnvConfig, HacConfig
-from cohac_jax.detector import DetectorConfig
-from cohac_jax.envs import make_env, mode_params
+from cohac_jax.detector.config import DetectorConfig
+from cohac_jax.envs import make_env
+from cohac_jax.envs.base import mode_params
 from cohac_jax.envs.mode_table import n_modes_of, resolve
-from cohac_jax.protocol import ExperimentConfig, ProtocolConfig
+from cohac_jax.experiment import loop, presets
+from cohac_jax.experiment import programs as protocol
+from cohac_jax.experiment.agents import AGENTS
+from cohac_jax.experiment.config import ExperimentConfig, ProtocolConfig
+from cohac_jax.plots import data, success
+from cohac_jax.plots import modes as plots_modes
 
 TINY_HAC = HacConfig(levels=2, horizon=6, hidden=(16,), batch_size=32, updates_per_episode=2, buffer_episodes=3)
 FOUR = {"length": [0.5, 0.5, 1.0, 1.0], "torque_sign": [1, -1, 1, -1]}
@@ -143,10 +147,10 @@ def test_a_named_set_runs_exactly_as_its_table():
     # the main job's smoke hac: test_agents' program (the same worker: conftest.SHARED_WORKER)
     cfg = dict(presets.get("main-smoke").runs)["hac"]
     assert cfg.env.modes == "torque_sign" and cfg.env.mode_table is None
-    named = protocol.run(cfg, progress=False)
+    named = loop.run(cfg, progress=False)
     table = cfg.replace(env=cfg.env.replace(mode_table={"torque_sign": [1, -1]}))
     assert table.env.modes == "custom"
-    as_table = protocol.run(table, progress=False)
+    as_table = loop.run(table, progress=False)
     for t in ("train", "tests"):
         pd.testing.assert_frame_equal(named[t], as_table[t])
     assert as_table["summary"]["mode_table"]["torque_sign"] == [1.0, -1.0]
@@ -208,7 +212,7 @@ def test_four_mode_table_end_to_end(tmp_path):
     per-mode and mode-trace figures."""
     out = tmp_path / "cohac"
     cfg = tiny("cohac", EnvConfig(mode_table=FOUR, max_actions=36, switch_every=2), modules=4, episodes=8)
-    res = protocol.run(cfg, out=str(out), progress=False)
+    res = loop.run(cfg, out=str(out), progress=False)
     tests = pd.read_csv(out / "tests.csv")
     assert sorted(tests["mode"].unique()) == [0, 1, 2, 3] and len(tests) == 4 * 2
     assert sorted(res["train"]["true_mode"].unique()) == [0, 1, 2, 3]
@@ -222,10 +226,10 @@ def test_four_mode_table_end_to_end(tmp_path):
     _, meta = ckpt.restore(ckpt.latest(), res["state"], fingerprint(cfg.to_dict()))
     ckpt.close()
     assert meta["mode_table"] == cfg.env.table.to_dict()  # the checkpoint carries the resolved table
-    with pytest.raises(protocol.RunDirError, match="different config"):  # the table is part of the fingerprint
+    with pytest.raises(loop.RunDirError, match="different config"):  # the table is part of the fingerprint
         other = cfg.replace(env=cfg.env.replace(mode_table={**FOUR, "length": [0.5, 0.5, 1.0, 2.0]}))
-        protocol.run(other, out=str(out), resume=True, progress=False)
-    per_mode = plots.fig_5_9(str(tmp_path), tmp_path / "per_mode.png")
-    trace = plots.fig_5_7(str(tmp_path), tmp_path / "trace.png")
+        loop.run(other, out=str(out), resume=True, progress=False)
+    per_mode = success.fig_5_9(str(tmp_path), tmp_path / "per_mode.png")
+    trace = plots_modes.fig_5_7(str(tmp_path), tmp_path / "trace.png")
     assert os.path.getsize(per_mode) > 10_000 and os.path.getsize(trace) > 10_000
-    assert plots._mode_label(stored, 2) == "mode 2 (length 1, torque_sign 1)"
+    assert data._mode_label(stored, 2) == "mode 2 (length 1, torque_sign 1)"

@@ -9,7 +9,9 @@ import numpy as np
 import pytest
 
 import cohac_jax
-from cohac_jax.envs import make_env, mode_params, mode_schedule
+from cohac_jax.envs import make_env
+from cohac_jax.envs.base import mode_params
+from cohac_jax.envs.modes import mode_schedule
 from cohac_jax.envs.pendulum import Pendulum, PendulumState, wrap_angle
 
 XML = os.path.join(os.path.dirname(cohac_jax.__file__), "assets", "pendulum.xml")

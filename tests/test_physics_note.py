@@ -1,18 +1,21 @@
 """SPEC section 2's pendulum physics note, checked with the hand-made controller of
-experiments/pendulum_physics_check.py: within 1000 actions the 0.1 kg and 1 kg pendulums reach HAC's end-goal
+`cohac_jax.bench.pendulum_physics`: within 1000 actions the 0.1 kg and 1 kg pendulums reach HAC's end-goal
 region [|theta| <= 0.16581, |thdot| <= 0.6] from every start, the 50 kg one (torque 2 N m against a
 gravity torque of up to 245 N m) only from starts within about 1.03 rad of upright (about 10% of
 U[pi/4, 7pi/4]). docs/results/pendulum_physics_check.json has the 200-start numbers."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
+import os
 import pathlib
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 
+from cohac_jax.bench import pendulum_physics
 from cohac_jax.envs.base import mode_params
 from cohac_jax.envs.pendulum import Pendulum, wrap_angle
 
@@ -21,10 +24,7 @@ SCRIPT = pathlib.Path(__file__).resolve().parents[1] / "experiments" / "pendulum
 
 @pytest.fixture(scope="module")
 def pc():
-    spec = importlib.util.spec_from_file_location("pendulum_physics_check", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return pendulum_physics
 
 
 @pytest.fixture(scope="module")
@@ -67,9 +67,14 @@ def test_max_power_pumping_energy_bound(pc):
     assert (e_max[theta <= 1.0] >= need).all()
 
 
-def test_script_writes_json(pc, tmp_path):
+def test_script_writes_json(tmp_path):
     out = tmp_path / "r.json"
-    pc.main(["--n-starts", "4", "--n-grid", "8", "--out", str(out)])
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join(filter(None, [str(SCRIPT.parents[1] / "src"), os.environ.get("PYTHONPATH")])),
+    }
+    cmd = [sys.executable, str(SCRIPT), "--n-starts", "4", "--n-grid", "8", "--out", str(out)]
+    subprocess.run(cmd, check=True, env=env, capture_output=True)
     data = json.loads(out.read_text())
     for key in ("n_starts", "max_actions", "success", "mean_steps_to_success", "command", "device"):
         assert key in data

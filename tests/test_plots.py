@@ -14,6 +14,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from cohac_jax import plots as P
+from cohac_jax.plots import detector, forgetting, modes, success
 
 SEEDS = (0, 1, 2)
 EPISODES = 80
@@ -150,8 +151,8 @@ def check_png(path, shape=None):
 
 
 def test_episode_starts_lay_episodes_end_to_end():
-    np.testing.assert_array_equal(P.episode_starts([10, 20, 30]), [0, 10, 30])
-    assert P.episode_starts([]).size == 0
+    np.testing.assert_array_equal(modes.episode_starts([10, 20, 30]), [0, 10, 30])
+    assert modes.episode_starts([]).size == 0
 
 
 def test_global_steps_one_run_sorted():
@@ -164,27 +165,27 @@ def test_global_steps_one_run_sorted():
             "active_module": [1, 1, 1, 0, 0],
         }
     )
-    g = P.global_steps(train, run=0)
+    g = modes.global_steps(train, run=0)
     np.testing.assert_array_equal(g["episode"], [0, 1, 2])
     np.testing.assert_array_equal(g["start"], [0, 10, 30])
     np.testing.assert_array_equal(g["end"], [10, 30, 60])
     # without active_module the module comes from the steps_module_K argmax
     t2 = train.drop(columns="active_module").assign(steps_module_0=[0, 0, 0, 20, 0], steps_module_1=[30, 0, 10, 0, 0])
-    np.testing.assert_array_equal(P.global_steps(t2, 0)["active_module"], [1, 0, 1])
+    np.testing.assert_array_equal(modes.global_steps(t2, 0)["active_module"], [1, 0, 1])
 
 
 def test_place_windows_with_and_without_window_size():
-    eps = P.global_steps(pd.DataFrame({"episode": [0, 1, 2], "length": [10, 20, 30], "true_mode": 0}))
+    eps = modes.global_steps(pd.DataFrame({"episode": [0, 1, 2], "length": [10, 20, 30], "true_mode": 0}))
     w = pd.DataFrame({"episode": [1, 1, 2, 2], "active": [0, 0, 1, 1]})
-    np.testing.assert_allclose(P.place_windows(w, eps, window=15), [15, 30, 45, 60])
-    np.testing.assert_allclose(P.place_windows(w, eps), [20, 30, 45, 60])  # spread evenly over the episode
+    np.testing.assert_allclose(modes.place_windows(w, eps, window=15), [15, 30, 45, 60])
+    np.testing.assert_allclose(modes.place_windows(w, eps), [20, 30, 45, 60])  # spread evenly over the episode
 
 
 def test_trace_segments_matches_modules_to_modes():
     train = pd.DataFrame(
         {"run": 0, "episode": [0, 1, 2], "length": [10, 20, 5], "true_mode": [0, 1, 0], "active_module": [1, 0, 0]}
     )
-    seg, mapping = P.trace_segments(train, run=0)
+    seg, mapping = modes.trace_segments(train, run=0)
     assert mapping == {1: 0, 0: 1}  # 10 + 20 agreeing steps beats 5
     np.testing.assert_array_equal(seg["start"], [0, 10, 30])
     np.testing.assert_array_equal(seg["end"], [10, 30, 35])
@@ -192,14 +193,14 @@ def test_trace_segments_matches_modules_to_modes():
     np.testing.assert_array_equal(seg["wrong"], [False, False, True])
     fig = Figure()
     FigureCanvasAgg(fig)
-    info = P.mode_trace(fig.subplots(), train)
+    info = modes.mode_trace(fig.subplots(), train)
     assert info["accuracy"] == pytest.approx(30 / 35)
 
 
 def test_trace_segments_from_windows_on_the_step_axis():
     train = pd.DataFrame({"run": 0, "episode": [0, 1, 2], "length": [10, 20, 30], "true_mode": [0, 0, 1]})
     w = pd.DataFrame({"run": 0, "episode": [1, 1, 2, 2], "true_mode": [0, 0, 1, 1], "active": [0, 0, 1, 1]})
-    seg, mapping = P.trace_segments(w, train=train, window=15)
+    seg, mapping = modes.trace_segments(w, train=train, window=15)
     # breakpoints: episode starts 0, 10, 30; window closes 15, 30, 45, 60
     np.testing.assert_array_equal(seg["start"], [0, 10, 15, 30, 45])
     np.testing.assert_array_equal(seg["end"], [10, 15, 30, 45, 60])
@@ -212,7 +213,7 @@ def test_unmatched_modules_get_their_own_rows():
     train = pd.DataFrame(
         {"run": 0, "episode": range(4), "length": 10, "true_mode": [0, 0, 1, 1], "active_module": [3, 3, 0, 4]}
     )
-    seg, mapping = P.trace_segments(train, n_modes=2)
+    seg, mapping = modes.trace_segments(train, n_modes=2)
     assert mapping == {3: 0, 0: 1}
     np.testing.assert_array_equal(seg["predicted"], [0, 0, 1, 2])  # module 4: unmatched, drawn at row n_modes
 
@@ -221,8 +222,8 @@ def test_mode_change_markers_count():
     fig = Figure()
     FigureCanvasAgg(fig)
     ax = fig.subplots()
-    assert P.mode_change_markers(ax, 200, 3000) == 14
-    assert P.mode_change_markers(ax, None, 3000) == 0
+    assert forgetting.mode_change_markers(ax, 200, 3000) == 14
+    assert forgetting.mode_change_markers(ax, None, 3000) == 0
 
 
 # ----------------------------------------------------------------------------------------------
@@ -244,28 +245,28 @@ def test_other_figures(preset, tmp_path, fid):
 
 
 def test_fig_5_9_three_modes(preset3, tmp_path):
-    img = check_png(P.fig_5_9(preset3, tmp_path / "f59.png"))
+    img = check_png(success.fig_5_9(preset3, tmp_path / "f59.png"))
     assert img.shape[0] > 800  # two rows of panels
 
 
 def test_fig_5_11_more_modules_than_modes(tmp_path):
     make_results(tmp_path / "cohac_5modules", "cohac", n_modes=2, max_modules=5, seed=3)
     make_results(tmp_path / "oracle", "oracle", seed=4, windows=False)
-    check_png(P.fig_5_11(str(tmp_path), tmp_path / "out" / "f511.png"))
+    check_png(detector.fig_5_11(str(tmp_path), tmp_path / "out" / "f511.png"))
 
 
 def test_fig_5_12_grouped_by_env(tmp_path):
     for env in ("pendulum", "ant_reacher"):
         for i, a in enumerate(("cohac_linear", "cohac_mlp")):
             make_results(tmp_path / env / a, a, seed=i)
-    img = check_png(P.fig_5_12(str(tmp_path), tmp_path / "f512.png"))
+    img = check_png(detector.fig_5_12(str(tmp_path), tmp_path / "f512.png"))
     assert img.shape[1] > 1500  # two loss panels and the trace
 
 
 def test_missing_agents_are_skipped(preset, tmp_path, caplog):
     sub = {"cohac": os.path.join(preset, "cohac"), "hac": os.path.join(preset, "hac")}
     with caplog.at_level(logging.WARNING, logger="cohac_jax.plots"):
-        out = P.fig_5_3(sub, tmp_path / "partial.png")
+        out = success.fig_5_3(sub, tmp_path / "partial.png")
     check_png(out, SUCCESS_LENGTH_SHAPE)
     assert "ddpg" in caplog.text and "flat_cohac" in caplog.text
     # an empty directory still gives a (labelled, empty) figure for every id
@@ -278,14 +279,14 @@ def test_missing_agents_are_skipped(preset, tmp_path, caplog):
 def test_detector_agent_without_windows_and_aliased_columns(tmp_path):
     make_results(tmp_path / "cohac", "cohac", windows=False, seed=5)  # trace falls back to train.csv
     make_results(tmp_path / "cohac_buffer", "cohac_buffer", aliases=True, seed=6)
-    check_png(P.fig_5_13(str(tmp_path), tmp_path / "f513.png"))
+    check_png(detector.fig_5_13(str(tmp_path), tmp_path / "f513.png"))
     fig = Figure()
     FigureCanvasAgg(fig)
-    assert P.module_loss(fig.subplots(), {"b": str(tmp_path / "cohac_buffer")}) == ["b"]
+    assert detector.module_loss(fig.subplots(), {"b": str(tmp_path / "cohac_buffer")}) == ["b"]
 
 
 def test_iqm_statistic(preset, tmp_path):
-    check_png(P.fig_5_6(preset, tmp_path / "iqm.png", stat="iqm"), SUCCESS_LENGTH_SHAPE)
+    check_png(success.fig_5_6(preset, tmp_path / "iqm.png", stat="iqm"), SUCCESS_LENGTH_SHAPE)
 
 
 def test_draw_all(preset, tmp_path):
@@ -323,7 +324,7 @@ def test_length_bands_stay_inside_the_action_budget():
     res = {"tests": tests, "config": {"env": {"name": "pendulum"}}}
     fig = Figure()
     ax = fig.subplots()
-    P.length_over_training(ax, {"hac": res})
+    success.length_over_training(ax, {"hac": res})
     ys = np.concatenate([p.vertices[:, 1] for c in ax.collections for p in c.get_paths()])
     assert ys.max() <= 1000.0 + 1e-9 and ys.min() >= 0.0
     assert ax.lines[0].get_ydata()[0] == pytest.approx(2300 / 3)
@@ -339,7 +340,7 @@ def test_agents_drawn_together_get_distinct_colours(tmp_path):
     fig = Figure()
     FigureCanvasAgg(fig)
     ax = fig.add_subplot()
-    P.success_over_training(ax, runs)
+    success.success_over_training(ax, runs)
     colours = [line.get_color() for line in ax.get_lines() if not line.get_label().startswith("_")]
     assert len(colours) == len(labels) and len(set(colours)) == len(labels)
     # an agent keeps its own colour beside others, and a variant drawn without its base keeps the base's

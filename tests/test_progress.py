@@ -9,8 +9,8 @@ from test_protocol import tiny
 from typer.testing import CliRunner
 
 from cohac_jax import progress as P
-from cohac_jax import protocol
-from cohac_jax.cli import app
+from cohac_jax.cli.main import app
+from cohac_jax.experiment import loop
 
 
 class _Terminal(io.StringIO):
@@ -85,7 +85,7 @@ def test_a_board_shows_a_row_per_child_from_its_status_file(tmp_path):
 
 def test_a_run_off_a_terminal_writes_plain_lines_with_the_detectors_live_modules(tmp_path, capsys):
     cfg = tiny(chunk=5)  # test_protocol's program
-    r = protocol.run(cfg, out=str(tmp_path / "run"), progress=True, checkpoint=False)
+    r = loop.run(cfg, out=str(tmp_path / "run"), progress=True, checkpoint=False)
     err = capsys.readouterr().err
     live = np.asarray(r["state"].tracker.live).sum(axis=1)
     assert "\r" not in err
@@ -94,7 +94,7 @@ def test_a_run_off_a_terminal_writes_plain_lines_with_the_detectors_live_modules
     assert P.format_live(live) in lines[-1]
     st = json.load(open(tmp_path / "run" / P.STATUS_FILE))
     assert st["done"] == 10 and st["closed"] and st["parts"][0].startswith("test m0 ")
-    protocol.run(cfg, progress=False)
+    loop.run(cfg, progress=False)
     assert capsys.readouterr().err == ""
 
 
@@ -127,7 +127,7 @@ chunk_episodes = 5
 
 
 def test_the_quiet_flag_prints_no_progress(tmp_path):
-    from cohac_jax import presets
+    from cohac_jax.experiment import presets
 
     toml = tmp_path / "tiny.toml"
     toml.write_text(TINY_TOML)

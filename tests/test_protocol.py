@@ -10,11 +10,12 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from cohac_jax import presets, protocol
 from cohac_jax.checkpoint import CheckpointError
 from cohac_jax.config import ConfigError, EnvConfig, HacConfig
-from cohac_jax.detector import DetectorConfig
-from cohac_jax.protocol import ExperimentConfig, ProtocolConfig
+from cohac_jax.detector.config import DetectorConfig
+from cohac_jax.experiment import loop, presets
+from cohac_jax.experiment import programs as protocol
+from cohac_jax.experiment.config import ExperimentConfig, ProtocolConfig
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -62,8 +63,8 @@ def test_training_modes_follow_the_schedule():
 def test_chunk_size_does_not_change_results():
     # 2-episode chunks (cut at 2, 4, 6, 8) against 5-episode ones (cut at 5), one test phase at the end: the
     # 2-episode chunk is main-smoke's (test_agents compiled it), the 5-episode one the tests below reuse
-    one = protocol.run(tiny(chunk=2, test_every=10), progress=False)
-    five = protocol.run(tiny(chunk=5, test_every=10), progress=False)
+    one = loop.run(tiny(chunk=2, test_every=10), progress=False)
+    five = loop.run(tiny(chunk=5, test_every=10), progress=False)
     for table in ("tests", "train", "windows"):
         a, b = one[table].drop(columns="chunk"), five[table].drop(columns="chunk")
         assert len(a) > 0
@@ -75,12 +76,12 @@ def test_kill_at_random_moments_and_resume_equals_uninterrupted(tmp_path):
     time; no results file is ever half-written, and the final results equal an uninterrupted run's."""
     import random
 
-    ref = protocol.run(tiny("hac", chunk=2), out=str(tmp_path / "ref"), progress=False)
+    ref = loop.run(tiny("hac", chunk=2), out=str(tmp_path / "ref"), progress=False)
     out = tmp_path / "killed"
     env = {**os.environ, "PYTHONPATH": os.path.join(ROOT, "src")}
     script = (
-        "import sys; sys.path.insert(0, {!r}); from test_protocol import tiny; from cohac_jax import protocol; "
-        "protocol.run(tiny('hac', chunk=2), out={!r}, resume=True, progress=False)"
+        "import sys; sys.path.insert(0, {!r}); from test_protocol import tiny; from cohac_jax.experiment import loop; "
+        "loop.run(tiny('hac', chunk=2), out={!r}, resume=True, progress=False)"
     ).format(os.path.join(ROOT, "tests"), str(out))
     rng = random.Random(os.environ.get("COHAC_KILL_SEED", "0"))
     kills = 0
@@ -102,7 +103,7 @@ def test_kill_at_random_moments_and_resume_equals_uninterrupted(tmp_path):
             f = out / f"{table}.csv"
             if f.exists() and f.stat().st_size > 1:  # (a table with no rows yet is an empty line)
                 pd.read_csv(f)  # parses: never truncated
-    res = protocol.run(tiny("hac", chunk=2), out=str(out), resume=True, progress=False)
+    res = loop.run(tiny("hac", chunk=2), out=str(out), resume=True, progress=False)
     assert kills >= 1
     for table in ("tests", "train"):
         pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "ref" / f"{table}.csv"), pd.read_csv(out / f"{table}.csv"))
@@ -114,17 +115,17 @@ def test_kill_at_random_moments_and_resume_equals_uninterrupted(tmp_path):
 def test_output_dir_is_protected(tmp_path):
     cfg = tiny("hac", episodes=2)  # the kill test's programs (2-episode chunks, 2 test episodes per mode)
     cfg = cfg.replace(protocol=cfg.protocol.replace(test_every=2, chunk_episodes=2))
-    protocol.run(cfg, out=str(tmp_path), progress=False)
+    loop.run(cfg, out=str(tmp_path), progress=False)
     before = (tmp_path / "train.csv").read_text()
     mask = os.umask(0)
     os.umask(mask)
     for f in ("train.csv", "tests.csv", "config.json", "summary.json"):  # atomic writes keep the usual permissions
         assert os.stat(tmp_path / f).st_mode & 0o777 == 0o666 & ~mask, f
-    with pytest.raises(protocol.RunDirError, match="already holds results"):
-        protocol.run(cfg, out=str(tmp_path), progress=False)
+    with pytest.raises(loop.RunDirError, match="already holds results"):
+        loop.run(cfg, out=str(tmp_path), progress=False)
     other = cfg.replace(hac=cfg.hac.replace(gamma=0.9))
-    with pytest.raises(protocol.RunDirError, match="different config"):
-        protocol.run(other, out=str(tmp_path), resume=True, progress=False)
+    with pytest.raises(loop.RunDirError, match="different config"):
+        loop.run(other, out=str(tmp_path), resume=True, progress=False)
     assert (tmp_path / "train.csv").read_text() == before
     # a tampered checkpoint is refused, not used
     steps = [d for d in (tmp_path / "checkpoints").iterdir() if d.name.isdigit()]
@@ -132,17 +133,17 @@ def test_output_dir_is_protected(tmp_path):
         if f.is_file():
             f.write_text("{not json")
     with pytest.raises(CheckpointError):
-        protocol.run(cfg, out=str(tmp_path), resume=True, progress=False)
+        loop.run(cfg, out=str(tmp_path), resume=True, progress=False)
     assert (tmp_path / "train.csv").read_text() == before
     # so is a truncated one (its array files cut in half)
     (tmp_path / "checkpoints").rename(tmp_path / "tampered")
-    protocol.run(cfg, out=str(tmp_path / "fresh"), progress=False)
+    loop.run(cfg, out=str(tmp_path / "fresh"), progress=False)
     steps = [d for d in (tmp_path / "fresh" / "checkpoints").iterdir() if d.name.isdigit()]
     for f in (steps[-1] / "state").rglob("*"):
         if f.is_file() and f.stat().st_size > 64:
             f.write_bytes(f.read_bytes()[: f.stat().st_size // 2])
     with pytest.raises(CheckpointError):
-        protocol.run(cfg, out=str(tmp_path / "fresh"), resume=True, progress=False)
+        loop.run(cfg, out=str(tmp_path / "fresh"), resume=True, progress=False)
 
 
 def test_every_preset_resolves_and_bad_presets_are_clear(tmp_path):
@@ -217,7 +218,7 @@ def test_envs_per_run_collects_episodes_side_by_side():
     each pair, the rings get both episodes and the updates double."""
     cfg = tiny("cohac", chunk=4, episodes=8).replace(env=EnvConfig(modes="torque_sign", max_actions=40, switch_every=4))
     cfg = cfg.replace(protocol=cfg.protocol.replace(envs_per_run=2, test_every=4))
-    r = protocol.run(cfg, progress=False)
+    r = loop.run(cfg, progress=False)
     tr = r["train"]
     assert sorted(tr["episode"].unique()) == list(range(8)) and len(tr) == 8 * 2
     assert tr.groupby(["run", "true_mode"]).size().tolist() == [4, 4, 4, 4]

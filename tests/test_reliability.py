@@ -11,10 +11,12 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from test_protocol import tiny
 
-from cohac_jax import protocol
 from cohac_jax.config import ConfigError, EnvConfig, HacConfig
-from cohac_jax.detector import DetectorConfig
-from cohac_jax.protocol import DivergenceError, ExperimentConfig, ProtocolConfig
+from cohac_jax.detector.config import DetectorConfig
+from cohac_jax.experiment import loop
+from cohac_jax.experiment import programs as protocol
+from cohac_jax.experiment.config import ExperimentConfig, ProtocolConfig
+from cohac_jax.experiment.programs import DivergenceError
 from cohac_jax.results import load
 
 
@@ -32,12 +34,12 @@ def test_a_nan_stops_the_run_at_the_next_chunk_and_keeps_what_was_written(tmp_pa
 
     monkeypatch.setattr(protocol, "train_chunk", poisoned)
     with pytest.raises(DivergenceError, match=r"run 1 \(seed 1\), training episode 4"):
-        protocol.run(cfg, out=str(tmp_path), progress=False)
+        loop.run(cfg, out=str(tmp_path), progress=False)
     res = load(str(tmp_path))  # everything written before the bad chunk is intact and loadable
     assert sorted(res["train"]["episode"].unique()) == [0, 1, 2, 3]
     monkeypatch.setattr(protocol, "train_chunk", real)
-    done = protocol.run(cfg, out=str(tmp_path), resume=True, progress=False)  # resumes from the last good one
-    ref = protocol.run(cfg, progress=False)
+    done = loop.run(cfg, out=str(tmp_path), resume=True, progress=False)  # resumes from the last good one
+    ref = loop.run(cfg, progress=False)
     pd.testing.assert_frame_equal(
         done["train"].drop(columns="chunk").reset_index(drop=True),
         ref["train"].drop(columns="chunk").reset_index(drop=True),
@@ -46,12 +48,12 @@ def test_a_nan_stops_the_run_at_the_next_chunk_and_keeps_what_was_written(tmp_pa
 
 
 def test_two_runs_cannot_share_an_output_directory(tmp_path):
-    lock = protocol._lock(str(tmp_path))  # as a live run holds it
+    lock = loop._lock(str(tmp_path))  # as a live run holds it
     try:
-        with pytest.raises(protocol.RunDirError, match="in use by another run"):
-            protocol.run(tiny("hac"), out=str(tmp_path), progress=False)
+        with pytest.raises(loop.RunDirError, match="in use by another run"):
+            loop.run(tiny("hac"), out=str(tmp_path), progress=False)
     finally:
-        protocol._unlock(lock)
+        loop._unlock(lock)
     assert not os.path.exists(tmp_path / "train.csv")
 
 
@@ -102,7 +104,7 @@ def test_random_valid_configs_construct(episodes, test_every, per_mode, levels, 
 def test_random_bad_command_line_overrides_are_rejected(section, data, value):
     import json
 
-    from cohac_jax import presets
+    from cohac_jax.experiment import presets
 
     field = data.draw(st.sampled_from([f.name for f in dataclasses.fields(SECTIONS[section])]))
     text = (

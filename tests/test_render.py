@@ -10,10 +10,11 @@ import pytest
 from PIL import Image
 from typer.testing import CliRunner
 
-from cohac_jax import hac as H
-from cohac_jax import protocol, render
-from cohac_jax.cli import app
-from cohac_jax.envs import mode_params
+from cohac_jax import render
+from cohac_jax.cli.main import app
+from cohac_jax.envs.base import mode_params
+from cohac_jax.experiment import programs as protocol
+from cohac_jax.hac import episode as H
 
 runner = CliRunner()
 
@@ -109,11 +110,11 @@ def test_ant_frames_show_the_goal_markers():
 def test_trained_policy_stream_is_the_policys_episodes(trained, tmp_path):
     """`cohac detector-bench --policy DIR`'s `trained` stream (issue 15): rollouts of the checkpoint's agent, each
     transition the pendulum's physics under the mode it is labelled with, episodes back to back."""
-    from cohac_jax import detector_bench as B
+    from cohac_jax.bench import streams
     from cohac_jax.envs import make_env
 
-    spec = B.StreamSpec(policy="trained", policy_dir=f"{trained}/cohac", switch_every=1, blocks=2)
-    s = B.make_stream(spec, [0, 1], str(tmp_path))
+    spec = streams.StreamSpec(policy="trained", policy_dir=f"{trained}/cohac", switch_every=1, blocks=2)
+    s = streams.make_stream(spec, [0, 1], str(tmp_path))
     env = make_env("pendulum", 1000)
     table = env.mode_table("torque_sign")
     for j in range(2):

@@ -15,10 +15,13 @@ from optuna.trial import TrialState
 from typer.testing import CliRunner
 
 import cohac_jax
-from cohac_jax import ConfigError, protocol
-from cohac_jax.cli import app
+from cohac_jax import ConfigError
+from cohac_jax.cli.main import app
+from cohac_jax.experiment import loop
+from cohac_jax.experiment import programs as protocol
 
-S = importlib.import_module("cohac_jax.search")  # the module; cohac_jax.search is the function
+S = importlib.import_module("cohac_jax.tune.study")  # the module; cohac_jax.search is the function
+W = importlib.import_module("cohac_jax.tune.workers")
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PRESET = cohac_jax.presets.get("quick-smoke")
 BASE = PRESET.runs[0][1]  # cohac on the 2-mode pendulum, CPU-sized
@@ -67,7 +70,7 @@ def test_bad_space_or_arguments_raise_config_error_before_compiling(monkeypatch,
 
 def test_search_runs_each_batch_as_one_population(monkeypatch):
     calls = []
-    real = protocol.run
+    real = loop.run
 
     def spy(cfg, **kw):
         calls.append((len(cfg.population), kw.get("check_divergence")))
@@ -119,7 +122,8 @@ def test_a_diverged_setting_fails_its_trial_only(tmp_path, monkeypatch):
 
 WORKER = """
 import sys, time
-from cohac_jax import presets, protocol, search
+from cohac_jax import search
+from cohac_jax.experiment import presets
 real = protocol.run
 calls = []
 def run(cfg, **kw):  # the second batch hangs, so the kill lands while its trials are RUNNING
@@ -155,7 +159,7 @@ def test_kill_9_mid_batch_then_rerun_finishes_exactly_n_trials(tmp_path, monkeyp
         p.send_signal(signal.SIGKILL)
         p.wait()
     calls = []
-    real = protocol.run
+    real = loop.run
     monkeypatch.setattr(protocol, "run", lambda cfg, **kw: calls.append(1) or real(cfg, **kw))
     study = cohac_jax.search(BASE, SPACE, n_trials=4, storage=storage, study_name="r", **KW)
     trials = study.get_trials()
@@ -174,12 +178,12 @@ def test_stale_running_trials_go_back_to_the_queue(tmp_path):
     study = optuna.create_study(storage=storage, study_name="s")
     st = study._storage
     sleeper = subprocess.Popen(["sleep", "30"])
-    dead = {"host": S._host_key(), "pid": sleeper.pid, "start": S._proc_start(sleeper.pid)[1]}
+    dead = {"host": W._host_key(), "pid": sleeper.pid, "start": W._proc_start(sleeper.pid)[1]}
     sleeper.kill()
     sleeper.wait()
     now = time.time()
     cases = {  # worker, last heartbeat, earlier requeues -> state after requeue_stale
-        "mine, beating": (S._me(), now, 0, TrialState.RUNNING),
+        "mine, beating": (W.this_worker(), now, 0, TrialState.RUNNING),
         "other host, beating": ({"host": "elsewhere", "pid": 1, "start": "1"}, now - 10, 0, TrialState.RUNNING),
         "other host, silent": ({"host": "elsewhere", "pid": 1, "start": "1"}, now - 1000, 0, TrialState.WAITING),
         "this host, process dead": (dead, now, 0, TrialState.WAITING),
@@ -189,12 +193,12 @@ def test_stale_running_trials_go_back_to_the_queue(tmp_path):
     for name, (worker, beat, requeues, _) in cases.items():
         t = study.ask()
         t.suggest_float("x", 0, 1)
-        st.set_trial_system_attr(t._trial_id, S._WORKER, worker)
-        st.set_trial_system_attr(t._trial_id, S._HEARTBEAT, beat)
+        st.set_trial_system_attr(t._trial_id, W.WORKER, worker)
+        st.set_trial_system_attr(t._trial_id, W.HEARTBEAT, beat)
         if requeues:
-            st.set_trial_system_attr(t._trial_id, S._REQUEUES, requeues)
+            st.set_trial_system_attr(t._trial_id, W._REQUEUES, requeues)
         ids[name] = t.number
-    changed = S.requeue_stale(study, stale_after_s=300, max_requeues=2)
+    changed = W.requeue_stale(study, stale_after_s=300, max_requeues=2)
     assert sorted(changed) == sorted(ids[n] for n, c in cases.items() if c[3] != TrialState.RUNNING)
     by_number = {t.number: t for t in study.get_trials()}
     assert {n: by_number[ids[n]].state for n in cases} == {n: c[3] for n, c in cases.items()}
@@ -202,12 +206,12 @@ def test_stale_running_trials_go_back_to_the_queue(tmp_path):
     silent = by_number[ids["other host, silent"]]
     t = study.ask()
     assert t.number == silent.number and t.suggest_float("x", 0, 1) == silent.params["x"]
-    assert study._storage.get_trial(t._trial_id).system_attrs[S._WORKER] is None
+    assert study._storage.get_trial(t._trial_id).system_attrs[W.WORKER] is None
 
 
 OPENER = """
 import os, sys, time
-from cohac_jax.search import open_study
+from cohac_jax.tune.study import open_study
 print("ready", flush=True)
 while not os.path.exists(sys.argv[2]):  # all start at once: they race to create the tables
     time.sleep(0.0005)
@@ -245,7 +249,7 @@ def test_two_cli_workers_share_one_study(tmp_path):
     # a trial numbered past n_trials (both workers asked at the same moment) is put back, never run
     assert all(t.state == TrialState.WAITING and t.number >= 8 for t in every if not t.state.is_finished())
     assert len({tuple(sorted(t.params.items())) for t in trials}) == 8
-    pids = [t.system_attrs[S._WORKER]["pid"] for t in trials]
+    pids = [t.system_attrs[W.WORKER]["pid"] for t in trials]
     assert set(pids) == {p.pid for p in procs}  # both workers ran trials
     # every trial ran exactly once: one batch folder holds it, and no batch was run a second time
     runs = sorted(n for d in os.listdir(out) if d.startswith("trials-") for n in map(int, d.split("-")[1:]))

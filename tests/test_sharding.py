@@ -14,8 +14,9 @@ import pandas as pd
 import pytest
 from test_protocol import tiny
 
-from cohac_jax import protocol
 from cohac_jax.config import ConfigError
+from cohac_jax.experiment import loop
+from cohac_jax.experiment import programs as protocol
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -27,10 +28,10 @@ import json, sys
 import jax
 sys.path.insert(0, sys.argv[2])
 from test_protocol import tiny
-from cohac_jax import protocol
+from cohac_jax.experiment import loop
 
 assert len(jax.local_devices()) == 4, jax.local_devices()
-r = protocol.run(tiny(chunk=5), out=f"{sys.argv[1]}/sharded", progress=False, devices=4)
+r = loop.run(tiny(chunk=5), out=f"{sys.argv[1]}/sharded", progress=False, devices=4)
 sh = jax.tree_util.tree_leaves(r["state"].agent.levels[0].actor)[0].sharding
 print(json.dumps({"summary_devices": r["summary"]["devices"], "n_shards": len(sh.device_set)}))
 """
@@ -49,7 +50,7 @@ def test_sharded_runs_equal_single_device(tmp_path):
     assert p.returncode == 0, p.stderr[-3000:]
     # the state really lives on 2 devices there, on 1 here
     assert json.loads(p.stdout.strip().splitlines()[-1]) == {"summary_devices": 2, "n_shards": 2}
-    one = protocol.run(tiny(chunk=5), out=str(tmp_path / "one"), progress=False)
+    one = loop.run(tiny(chunk=5), out=str(tmp_path / "one"), progress=False)
     assert one["summary"]["devices"] == 1
     assert len(jax.tree_util.tree_leaves(one["state"].agent.levels[0].actor)[0].sharding.device_set) == 1
     for table in ("train", "tests", "windows"):

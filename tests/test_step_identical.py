@@ -26,10 +26,10 @@ import jax
 import numpy as np
 import pytest
 
-from cohac_jax import protocol
 from cohac_jax.config import EnvConfig, HacConfig
-from cohac_jax.detector import DetectorConfig
-from cohac_jax.protocol import ExperimentConfig, ProtocolConfig
+from cohac_jax.detector.config import DetectorConfig
+from cohac_jax.experiment import programs as protocol
+from cohac_jax.experiment.config import ExperimentConfig, ProtocolConfig
 
 PATH = os.path.join(os.path.dirname(__file__), "data", "step_digests.json")
 AGENTS = ("hac", "cohac")  # 3-level plain HAC; 2-level cohac with its detector and moduled level
@@ -145,14 +145,14 @@ def test_training_and_testing_are_bit_identical_to_the_recorded_digests(agent, s
 
 
 def test_matmul_precision_is_validated_and_reaches_the_compiled_program():
-    from cohac_jax import hac as H
     from cohac_jax.config import ConfigError
+    from cohac_jax.hac import structure
 
     with pytest.raises(ConfigError, match="matmul_precision"):
         HacConfig(matmul_precision="fp16")
     with pytest.raises(ConfigError, match="steps_per_iteration"):
         HacConfig(steps_per_iteration=0)
-    assert H.matmul_precision(HacConfig()) == H.MATMUL_DEFAULTS[jax.default_backend()]
+    assert structure.matmul_precision(HacConfig()) == structure.MATMUL_DEFAULTS[jax.default_backend()]
     cfg = tiny("hac", matmul_precision="bfloat16")
     a = protocol.build_agent(cfg)
     state = jax.eval_shape(lambda: protocol.init_state(a, cfg))  # lowering needs the state's shapes only

@@ -1,7 +1,7 @@
 """cohac-jax: Contextual Hierarchical Actor-Critic (CoHAC) and its baselines, in JAX.
 
 Public API: `Config` (= ExperimentConfig) and its parts, `presets`, `train`, `evaluate`, `load`, and
-`search` (Optuna hyper-parameter search over populations; the module is `cohac_jax.search` in sys.modules,
+`search` (Optuna hyper-parameter search over populations; the module is `cohac_jax.tune.study`,
 the package attribute is the function).
 """
 
@@ -9,12 +9,12 @@ from cohac_jax import xla_flags
 
 xla_flags.apply()  # before any JAX backend starts (GPU runs reproducible across processes)
 
-from cohac_jax import presets  # noqa: E402
 from cohac_jax.api import Results, evaluate, load, load_trained, train  # noqa: E402
 from cohac_jax.config import ConfigError, EnvConfig, HacConfig  # noqa: E402
-from cohac_jax.detector import DetectorConfig  # noqa: E402
-from cohac_jax.protocol import ExperimentConfig, ProtocolConfig  # noqa: E402
-from cohac_jax.search import search  # noqa: E402
+from cohac_jax.detector.config import DetectorConfig  # noqa: E402
+from cohac_jax.experiment import presets  # noqa: E402
+from cohac_jax.experiment.config import ExperimentConfig, ProtocolConfig  # noqa: E402
+from cohac_jax.tune.study import search  # noqa: E402
 
 Config = ExperimentConfig
 

@@ -21,8 +21,11 @@ import jax
 import numpy as np
 import pandas as pd
 
-from cohac_jax import protocol, results
-from cohac_jax.protocol import ExperimentConfig
+from cohac_jax import results
+from cohac_jax.experiment import config as experiment_config
+from cohac_jax.experiment import loop
+from cohac_jax.experiment import programs as protocol
+from cohac_jax.experiment.config import ExperimentConfig
 
 
 @dataclass
@@ -80,14 +83,14 @@ def population_groups(
     so settings are grouped by those values, one program per group. Raises ConfigError for a bad name or
     value, before anything compiles."""
     from cohac_jax.config import ConfigError
-    from cohac_jax.presets import apply_overrides
+    from cohac_jax.experiment.presets import apply_overrides
 
     groups: dict[str, tuple[dict, list]] = {}
     for k, setting in enumerate(population):
         if not isinstance(setting, dict):
             raise ConfigError(f"population[{k}] = {setting!r} is invalid: allowed a dict of SECTION.FIELD: value")
-        shape = {n: v for n, v in setting.items() if n not in protocol.POPULATION_FIELDS}
-        traced = {n: v for n, v in setting.items() if n in protocol.POPULATION_FIELDS}
+        shape = {n: v for n, v in setting.items() if n not in experiment_config.POPULATION_FIELDS}
+        traced = {n: v for n, v in setting.items() if n in experiment_config.POPULATION_FIELDS}
         key = json.dumps(shape, sort_keys=True, default=list)
         groups.setdefault(key, (shape, []))[1].append((k, traced))
     out = []
@@ -120,13 +123,13 @@ def train(
     if seeds is not None:
         config = config.replace(seeds=tuple(seeds))
     if population is None:
-        r = protocol.run(config, out=out, resume=resume, progress=progress)
+        r = loop.run(config, out=out, resume=resume, progress=progress)
         return Results(config, r["tests"], r["train"], r["windows"], r["summary"], r["state"])
     population = [dict(s) for s in population]
     groups = population_groups(config, population)
-    if len(groups) == 1 and not any(n not in protocol.POPULATION_FIELDS for s in population for n in s):
+    if len(groups) == 1 and not any(n not in experiment_config.POPULATION_FIELDS for s in population for n in s):
         cfg = groups[0][0]
-        r = protocol.run(cfg, out=out, resume=resume, progress=progress)
+        r = loop.run(cfg, out=out, resume=resume, progress=progress)
         return Results(cfg, r["tests"], r["train"], r["windows"], r["summary"], r["state"])
     import os
 
@@ -136,7 +139,7 @@ def train(
     setting_configs: list[Any] = [None] * len(population)
     states = []
     for g, (cfg, index) in enumerate(groups):
-        r = protocol.run(
+        r = loop.run(
             cfg, out=None if out is None else os.path.join(out, f"group-{g}"), resume=resume, progress=progress
         )
         states.append(r["state"])
@@ -173,7 +176,7 @@ def evaluate(result: Results, episodes_per_mode: int = 200, phase: int = 10_000)
         protocol.test_keys(cfg, phase),
     )
     m = jax.tree_util.tree_map(np.asarray, m)
-    return protocol._with_setting(results.test_rows(m, cfg.run_seeds, phase, int(cfg.protocol.episodes), chunk=-1), cfg)
+    return loop._with_setting(results.test_rows(m, cfg.run_seeds, phase, int(cfg.protocol.episodes), chunk=-1), cfg)
 
 
 def load(path: str) -> Results:

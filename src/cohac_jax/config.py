@@ -67,8 +67,9 @@ class EnvConfig(_Base):
     mode_table: dict[str, tuple] | None = None  # e.g. {"length": (0.5, 1.0)}; None: the named set `modes`
 
     def __post_init__(self) -> None:
-        from cohac_jax.envs import ENV_NAMES, SCHEDULES
+        from cohac_jax.envs import ENV_NAMES
         from cohac_jax.envs.mode_table import CUSTOM, NAMED, ModeTableError, resolve
+        from cohac_jax.envs.modes import SCHEDULES
 
         _choice(self, "name", ENV_NAMES)
         if self.mode_table is None:
@@ -184,7 +185,7 @@ class HacConfig(_Base):
 
 @dataclass(frozen=True)
 class TrainConfig(_Base):
-    """One training run of HAC on an env: what `hac.train` needs."""
+    """One training run of HAC on an env: what `hac.episode.train` needs."""
 
     env: EnvConfig = field(default_factory=EnvConfig)
     hac: HacConfig = field(default_factory=HacConfig)

@@ -323,7 +323,7 @@ class Progress:
             pass  # the status file is for watchers only: never fail a run over it
 
 
-STATUS_FILE = "status.json"  # what `protocol.run` writes in its results directory (`status_path`)
+STATUS_FILE = "status.json"  # what `experiment.loop.run` writes in its results directory (`status_path`)
 
 
 def read_status(path: str) -> dict | None:

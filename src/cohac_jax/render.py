@@ -26,11 +26,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cohac_jax import hac as H
-from cohac_jax import protocol
-from cohac_jax.agents import Agent
-from cohac_jax.envs import mode_params
-from cohac_jax.protocol import ExperimentConfig
+from cohac_jax.envs.base import mode_params
+from cohac_jax.experiment import programs as protocol
+from cohac_jax.experiment.agents import Agent
+from cohac_jax.experiment.config import ExperimentConfig
+from cohac_jax.hac import acting as hac_acting
+from cohac_jax.hac import episode as H
+from cohac_jax.hac import structure
 
 PyTree = Any
 RENDER_PHASE = 10_000  # the test-key phase of a rendered episode (as `api.evaluate`): disjoint from training's
@@ -45,7 +47,7 @@ class RenderError(RuntimeError):
 # ----------------------------------------------------------------------------------------------
 def config_from_dict(d: dict) -> ExperimentConfig:
     """A results directory's config.json -> the ExperimentConfig that wrote it."""
-    from cohac_jax.presets import SECTIONS, _section
+    from cohac_jax.experiment.presets import SECTIONS, _section
 
     sections = {k: _section(k, d.get(k, {})) for k in SECTIONS}
     rest = {k: d[k] for k in ("agent", "moduled_level") if k in d}
@@ -75,7 +77,7 @@ class LoadedRun:
     directory: str
     config: ExperimentConfig
     agent: Agent
-    state: H.TrainState  # batched over runs
+    state: structure.TrainState  # batched over runs
     chunk: int  # the checkpoint's chunk
 
 
@@ -142,19 +144,19 @@ def _pick_run(cfg: ExperimentConfig, seed: int | None) -> int:
 
 
 @partial(jax.jit, static_argnums=(0,))
-def _init(agent: Agent, env_params: PyTree, key: jax.Array) -> H.Core:
-    return H.init_episode(agent.hac, env_params, key, False)
+def _init(agent: Agent, env_params: PyTree, key: jax.Array) -> hac_acting.Core:
+    return hac_acting.init_episode(agent.hac, env_params, key, False)
 
 
 # one compiled program per agent: the mode, the run and the networks are arguments
 @partial(jax.jit, static_argnums=(0,))
-def _advance(agent: Agent, acting, env_params, modules, context, core: H.Core, ts: PyTree):
-    """One primitive step of a test episode as `hac.collect`'s loop body does it for one run: the moduled
+def _advance(agent: Agent, acting, env_params, modules, context, core: hac_acting.Core, ts: PyTree):
+    """One primitive step of a test episode as `hac.acting.collect`'s loop body does it for one run: the moduled
     level acts with the detector's active module, then the detector scores the transition (no learning)."""
     tracker, ml = agent.wiring.tracker, agent.wiring.moduled_level
     mods = modules if tracker is None else modules.at[ml].set(tracker.active(ts))
     running = ~core.done
-    new, _, (o, a, o2) = H.step(
+    new, _, (o, a, o2) = hac_acting.step(
         agent.hac, acting, env_params, mods, context, core, tuple(() for _ in agent.hac.levels), False
     )
     if tracker is not None:
@@ -164,7 +166,7 @@ def _advance(agent: Agent, acting, env_params, modules, context, core: H.Core, t
 
 def rollout(run: LoadedRun, seed: int | None = None, mode: int = 0, episode: int = 0) -> EpisodeTrace:
     """One greedy test episode of one run in `mode`, on the host: the real `hac.step` (jitted once, called
-    per primitive action) and, for a detector, its `observe`/`active` exactly as `hac.collect`'s test loop
+    per primitive action) and, for a detector, its `observe`/`active` exactly as `hac.acting.collect`'s test loop
     (it scores and switches, never learns), starting from the detector state that training left."""
     cfg, agent = run.config, run.agent
     n_modes = cfg.env.n_modes
@@ -179,7 +181,7 @@ def rollout(run: LoadedRun, seed: int | None = None, mode: int = 0, episode: int
     # the key a test phase would give this run's episode `episode` in `mode`
     key = protocol.test_keys(cfg, RENDER_PHASE)[r]
     key = jax.random.fold_in(jax.random.fold_in(key, mode), episode)
-    acting = H.AgentState(one.agent.levels, (), one.agent.hp)
+    acting = structure.AgentState(one.agent.levels, (), one.agent.hp)
     core = _init(agent, env_params, key)
     ts = one.tracker
     obs, goals, actions, used = [np.asarray(core.obs)], [], [], []

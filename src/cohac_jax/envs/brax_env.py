@@ -4,7 +4,7 @@
 
 - observation: the env's state vector ++ the episode's end goal; actions in [-1, 1] (Brax's policies squash
   with tanh), mapped affinely onto the env's action box;
-- reward: the env's dense extrinsic reward (the one the `ddpg` agent learns from); `done` = the goal reached
+- reward: the env's dense extrinsic reward (the one the `hac.ddpg` agent learns from); `done` = the goal reached
   (HAC's success test, a true terminal); `metrics['success']` = the same, sparse;
 - the hidden mode lives in `State.info['mode']` and follows a per-env episode counter (`info['episode']`):
   episode e of an env runs in the mode of block e // switch_every of the schedule, so mode blocks are counted

@@ -31,8 +31,8 @@ Data flows results -> figure: each module imports only those listed above it.
 * `success`: test success and length over training (5.3, 5.4, 5.6, 5.8, 5.9, 5.14, generic, baselines).
 * `forgetting`: training-episode length with the mode changes marked (5.5).
 * `detector`: window loss and live modules (5.11, 5.12, 5.13).
-* this package: the figure registry (`FIGURES`) and `draw_all`; every name of the former `plots.py` is
-  re-exported here, so `plots.X` keeps working.
+* `plots.step_figure`: the step-based comparison with Brax's agents (the baselines figure).
+* this package: the figure registry (`FIGURES`) and `draw_all`; the helpers are imported from their modules.
 """
 
 from __future__ import annotations
@@ -43,100 +43,17 @@ import os
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
-# every name the former single-file plots.py defined stays reachable as `plots.X` (main_job, step_figure,
-# experiments and tests use some private ones); a module per family of figures holds the code
-from cohac_jax.plots.data import (  # noqa: F401
-    _ENV_NAMES,
-    ALIASES,
-    Results,
-    Source,
-    _as_results,
-    _col,
-    _env_of,
-    _env_title,
-    _episodes,
-    _find,
-    _groups,
-    _is_results_dir,
-    _max_length,
-    _mode_label,
-    _n_modes,
-    _Pick,
-    _switch_every,
-    _window_size,
-    discover,
-)
-from cohac_jax.plots.detector import (  # noqa: F401
-    _LINEAR,
-    _MLP,
-    _UNKNOWN,
-    _nice_bin,
-    _per_episode_window_stat,
-    fig_5_11,
-    fig_5_12,
-    fig_5_13,
-    live_modules_over_training,
-    module_loss,
-)
-from cohac_jax.plots.forgetting import (  # noqa: F401
-    fig_5_5,
-    mode_change_markers,
-    train_length_over_training,
-)
-from cohac_jax.plots.modes import (  # noqa: F401
-    _match,
-    _trace_figure,
-    episode_starts,
-    fig_5_7,
-    fig_5_10,
-    global_steps,
-    mode_trace,
-    place_windows,
-    trace_segments,
-)
-from cohac_jax.plots.style import (  # noqa: F401
-    _PALETTE,
-    _PRED_COLOR,
-    _SPARE,
-    _TRUE_COLOR,
-    _WRONG_COLOR,
-    DISPLAY,
-    _band,
-    _color,
-    _colors,
-    _display,
-    _finish,
-    _new,
-    _panel,
-    _plot_band,
-    _save,
-)
-from cohac_jax.plots.success import (  # noqa: F401
-    _BASELINES,
-    _VS_ORACLE,
-    _curves,
-    _fig_baselines,
-    _success_length,
-    _test_curve,
-    fig_5_3,
-    fig_5_4,
-    fig_5_6,
-    fig_5_8,
-    fig_5_9,
-    fig_5_14,
-    fig_generic,
-    length_over_training,
-    success_over_training,
-)
+from cohac_jax.plots.data import _groups
+from cohac_jax.plots.detector import fig_5_11, fig_5_12, fig_5_13
+from cohac_jax.plots.forgetting import fig_5_5
+from cohac_jax.plots.modes import fig_5_7, fig_5_10
+from cohac_jax.plots.success import _fig_baselines, fig_5_3, fig_5_4, fig_5_6, fig_5_8, fig_5_9, fig_5_14, fig_generic
 
 log = logging.getLogger(__name__)
 
 __all__ = [
-    "ALIASES",
     "FIGURES",
-    "discover",
     "draw_all",
-    "episode_starts",
     "fig_5_3",
     "fig_5_4",
     "fig_5_5",
@@ -150,16 +67,6 @@ __all__ = [
     "fig_5_13",
     "fig_5_14",
     "fig_generic",
-    "global_steps",
-    "length_over_training",
-    "live_modules_over_training",
-    "mode_change_markers",
-    "mode_trace",
-    "module_loss",
-    "place_windows",
-    "success_over_training",
-    "trace_segments",
-    "train_length_over_training",
 ]
 
 

@@ -1,0 +1,5 @@
+"""`python -m cohac_jax.cli`: the `cohac` command."""
+
+from cohac_jax.cli.main import main
+
+main()

@@ -1,0 +1,179 @@
+"""The context detector's configuration: `DetectorConfig` (hyper-parameters, readings and their validation) and
+`DetectorHyper`, the numeric fields that are traced per run (`HYPER_FIELDS`).
+
+Apart from `detector.tracker` (the tracker's state and algorithm) so that what a config means and accepts reads on its
+own, and every config user (experiment config, presets, benchmarks) needs no tracker code.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from cohac_jax.config import _Base, _choice, _fail, _float, _int
+
+Array = jax.Array
+
+
+# ----------------------------------------------------------------------------------------------
+# Configuration
+# ----------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class DetectorConfig(_Base):
+    """Hyper-parameters of the context detector. Defaults are chosen for the pendulum: obs
+    [cos th, sin th, thdot], 1-d torque in [-2, 2], 0.02 s per action, modes switch every 200 episodes
+    (at least about 10^4 primitive steps once episodes are short, 2 * 10^5 while they last 1000 steps)."""
+
+    # Static number of module slots. The thesis's known-modes pendulum has 2 modes (torque sign).
+    max_modules: int = 2
+    # None: number of modes unknown, a candidate every window while fewer than max_modules are live
+    # (thesis 5.4.1). An int m: stop spawning at m live modules.
+    known_modes: int | None = None
+    # n primitive transitions per window: much shorter than a mode block (>= 10^4 steps) so a window almost
+    # always sees one mode, and half of a 1000-step early episode so modules get 2 updates per episode.
+    window: int = 500
+    # TrainModule minibatch; 2 * window / batch_size = 40 Adam steps per trained module per window.
+    batch_size: int = 25
+    # Adam step size. The tension: a fresh candidate must fit one window well enough to beat the stale module
+    # of the previous mode, while the established modules must settle near their floor. Measured on
+    # random-action pendulum streams (modes every 20 episodes): with 1e-2 the global linear modules stay
+    # jitter-limited (window loss ~1.6e-4) and candidates fitted to one window beat them inside a mode, so
+    # with 5 allowed and 2 real modes 3-5 go live; 3e-3 and 1e-3 give exactly 2 and 99.5% matched accuracy.
+    # The 3-mode mass set is harder: with these defaults masses 1 and 50 share a module (2 live, 70%);
+    # sigma = 0.2 with batch_size = 10 finds all 3 (93%), but then 1 of 3 torque-sign runs with 5 allowed
+    # spawned a third module. (Those streams had windows aligned with episodes; see `Detector.update`.)
+    lr: float = 3e-3
+    # Per-step smoothing of lambda: a time constant of 1 / alpha = 50 steps, 10x shorter than a window, long
+    # enough to average over the steps where torque is near 0 and all modules predict alike.
+    alpha: float = 0.02
+    # Smoothing of lambda at the window step (1: the window score replaces lambda; see `detector.tracker`'s docstring).
+    window_alpha: float = 1.0
+    # Switch margin on lambda (in [0, 1]): the newcomer must lead by 0.2. At the window step with two
+    # modules this means a normalised-loss gap d with tanh(d / (2 sigma^2)) > phi, i.e. a candidate must
+    # have a loss at least ~20% below the active module's on the same window.
+    phi: float = 0.2
+    # Softmax temperature on unit-mean losses: with 2 modules, loss 0 vs 2 gives scores 0.98 / 0.02.
+    sigma: float = 0.5
+    # Huber threshold on the error norm: per-step errors of pendulum predictions are below ~0.5 (thdot
+    # changes by at most ~0.6 per step), so this is MSE except on rare outliers (edge states, resets).
+    delta: float = 1.0
+    # The first module trains alone for 20 windows (10^4 steps, about 10 early episodes, all in mode 0), long
+    # enough to converge so that candidates don't split the first mode.
+    warmup_windows: int = 20
+    # () = linear predictor (the thesis's choice where it did as well as the MLP); e.g. (128, 128, 128).
+    hidden: tuple[int, ...] = ()
+    # Figure 5.13 variant: every module keeps a ring of the windows assigned to it and trains from it.
+    persistent_buffer: bool = False
+    # Ring size per module for that variant (100 windows); it rides in the detector state, so keep it modest.
+    buffer_size: int = 50_000
+    # Readings where the thesis is silent (measured on `cohac detector-bench`; see docs/design.md):
+    # per-step scores normalise the losses to unit mean over the live modules at every step ("step"), or by one
+    # scalar per window, the live modules' mean loss over the previous window ("window")
+    normalise: str = "step"
+    # "residual": s' = s + f(s, a); "direct": s' = f(s, a) (the thesis's T_i(s, a) -> s')
+    predict: str = "residual"
+    # close the window at every episode end too (modes change only between episodes), so no window mixes modes
+    close_at_episode_end: bool = False
+    # Which detector: "softmax" (the thesis's, `detector.tracker`) or "cusum" (a calibrated sequential test of Gaussian
+    # next-state models, `detector.cusum`). The cusum_* fields below are read by "cusum" only.
+    kind: str = "softmax"
+    # Target false alarms per primitive step; the threshold is h = log(max_modules / cusum_false_alarm).
+    cusum_false_alarm: float = 1e-5
+    # The new-mode alternative: the active module's density moved this many standard deviations (MBCD: 2).
+    cusum_new_sigmas: float = 2.0
+    # Drift allowance k (nats per step) subtracted from every statistic's increment.
+    cusum_drift: float = 0.0
+    # Windows a module trains before its density is tested (against others, or as the active one).
+    cusum_settle_windows: int = 2
+    # Floor on every per-dimension standard deviation (obs units).
+    cusum_min_std: float = 1e-3
+    # The window step's spawn / switch test (kind "softmax"): "thesis" (a fresh candidate's in-sample window loss)
+    # or "action" (does the window's response to the action match a module's? `detector.action`; beyond the
+    # thesis). Both fields were added after runs existed: checkpoint.NEUTRAL_FIELDS keeps old fingerprints.
+    spawn_test: str = "thesis"
+    # "action": a module explains a window while its control-Jacobian mismatch rho (in [0, 1]) is below this.
+    action_rho: float = 0.5
+    # "action": the obs rows rho reads (() = all). The pendulum's (2,) = thdot: a torque moves the velocity within
+    # a step; a linear module's action coefficients in the cos/sin rows are artifacts of the state nonlinearity
+    # under a state-dependent policy and swamp the response of a 50 kg pendulum (docs/design.md). Added after runs
+    # existed: checkpoint.NEUTRAL_FIELDS keeps old fingerprints.
+    action_rows: tuple[int, ...] = ()
+
+    def __post_init__(self) -> None:
+        if isinstance(self.hidden, list):
+            object.__setattr__(self, "hidden", tuple(self.hidden))
+        if isinstance(self.action_rows, list):
+            object.__setattr__(self, "action_rows", tuple(self.action_rows))
+        _int(self, "max_modules", 1, 64)
+        km = self.known_modes
+        if km is not None and (not isinstance(km, int) or isinstance(km, bool) or not 1 <= km <= self.max_modules):
+            _fail("DetectorConfig", "known_modes", km, f"None or an int in [1, max_modules = {self.max_modules}]")
+        _int(self, "window", 1, 10_000_000)
+        _int(self, "batch_size", 1, 2 * self.window)
+        _float(self, "lr", 0.0, 1.0, lo_open=True)
+        _float(self, "alpha", 0.0, 1.0)
+        _float(self, "window_alpha", 0.0, 1.0)
+        _float(self, "phi", 0.0, 1.0)
+        _float(self, "sigma", 0.0, 1e6, lo_open=True)
+        _float(self, "delta", 0.0, 1e6, lo_open=True)
+        _int(self, "warmup_windows", 0)
+        if not (isinstance(self.hidden, tuple) and all(isinstance(h, int) and h > 0 for h in self.hidden)):
+            _fail("DetectorConfig", "hidden", self.hidden, "a tuple of positive ints")
+        if not isinstance(self.persistent_buffer, bool):
+            _fail("DetectorConfig", "persistent_buffer", self.persistent_buffer, "True or False")
+        _choice(self, "normalise", ("step", "window"))
+        _choice(self, "predict", ("residual", "direct"))
+        if not isinstance(self.close_at_episode_end, bool):
+            _fail("DetectorConfig", "close_at_episode_end", self.close_at_episode_end, "True or False")
+        # checked whether or not the variant is on, so a bad value never waits to surprise a later run
+        _int(self, "buffer_size", self.window if self.persistent_buffer else 1, 100_000_000)
+        _choice(self, "kind", ("softmax", "cusum"))
+        _float(self, "cusum_false_alarm", 0.0, 1.0, lo_open=True, hi_open=True)
+        _float(self, "cusum_new_sigmas", 1.0, 100.0, lo_open=True)
+        _float(self, "cusum_drift", 0.0, 1e6)
+        _int(self, "cusum_settle_windows", 0)
+        _float(self, "cusum_min_std", 0.0, 1e6, lo_open=True)
+        _choice(self, "spawn_test", ("thesis", "action"))
+        _float(self, "action_rho", 0.0, 1.0, lo_open=True, hi_open=True)
+        rows = self.action_rows
+        if not (
+            isinstance(rows, tuple)
+            and all(isinstance(r, int) and not isinstance(r, bool) and r >= 0 for r in rows)
+            and len(set(rows)) == len(rows)
+        ):
+            _fail("DetectorConfig", "action_rows", rows, "a tuple of distinct non-negative ints (obs rows; () = all)")
+        if self.spawn_test == "action" and (self.persistent_buffer or self.kind != "softmax"):
+            _fail("DetectorConfig", "spawn_test", self.spawn_test, "'thesis' with persistent_buffer or kind != softmax")
+
+    @property
+    def spawn_cap(self) -> int:
+        """Live modules beyond which no candidate is trained."""
+        return self.max_modules if self.known_modes is None else self.known_modes
+
+
+# ----------------------------------------------------------------------------------------------
+# Traced hyper-parameters
+# ----------------------------------------------------------------------------------------------
+# DetectorConfig fields that are traced per run (a population varies them without recompiling)
+HYPER_FIELDS = ("lr", "alpha", "window_alpha", "phi", "sigma", "delta", "warmup_windows")
+
+
+@struct.dataclass
+class DetectorHyper:
+    """One run's numeric detector hyper-parameters: float32 scalars in the state, not static config."""
+
+    lr: Array
+    alpha: Array
+    window_alpha: Array
+    phi: Array
+    sigma: Array
+    delta: Array
+    warmup_windows: Array  # int32
+
+    @classmethod
+    def of(cls, cfg: DetectorConfig) -> DetectorHyper:
+        f = lambda name: jnp.asarray(getattr(cfg, name), jnp.float32)
+        return cls(*(f(n) for n in HYPER_FIELDS[:-1]), jnp.asarray(cfg.warmup_windows, jnp.int32))

@@ -1,0 +1,84 @@
+"""What a grid trains (`cohac grid`): the jobs resolved from the presets it names, an agent that several presets
+share (the same canonical config) one job serving each of them.
+
+Apart from the driver (`grid.driver`) and the workers (`grid.worker`), which both resolve the same jobs from a `Spec`:
+planning needs no process, no device and no compile, and every error surfaces here before anything starts.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from cohac_jax.config import ConfigError
+from cohac_jax.experiment.agents import canonical
+from cohac_jax.experiment.config import ExperimentConfig
+
+# the thesis's pendulum grid (fig5_14 is the Ant Reacher: figure 5.14 of the thesis)
+PENDULUM_GRID = ("fig5_3", "fig5_5", "fig5_6", "fig5_9", "fig5_11", "fig5_12", "fig5_13", "beyond")
+
+
+@dataclass(frozen=True)
+class Member:
+    """One preset label served by a job: its own (preset-resolved) config goes to its folder."""
+
+    preset: str
+    label: str
+    config: ExperimentConfig
+
+
+@dataclass(frozen=True)
+class Job:
+    """One compiled program: the canonical config it trains and every preset label it serves."""
+
+    name: str
+    config: ExperimentConfig
+    members: tuple[Member, ...]
+
+
+@dataclass(frozen=True)
+class Spec:
+    """What the grid was asked for (workers resolve the same jobs from it)."""
+
+    presets: tuple[str, ...]
+    seeds: int | None = None
+    episodes: int | None = None
+    overrides: tuple[str, ...] = ()
+    agents: tuple[str, ...] = ()
+
+
+def resolve(spec: Spec) -> list[Job]:
+    """The grid's jobs, in preset order; raises ConfigError naming the preset or option, before any compile."""
+    from cohac_jax.checkpoint import fingerprint  # imports orbax: only once a grid is resolved
+    from cohac_jax.experiment import presets
+
+    if not spec.presets:
+        raise ConfigError("grid: name at least one preset (--preset)")
+    if len(set(spec.presets)) != len(spec.presets):
+        raise ConfigError(f"grid: --preset {list(spec.presets)} names a preset twice")
+    if spec.seeds is not None and (not isinstance(spec.seeds, int) or spec.seeds < 1):
+        raise ConfigError(f"grid: --seeds = {spec.seeds!r} is invalid: allowed a positive int")
+    jobs: dict[str, tuple[str, ExperimentConfig, list[Member]]] = {}
+    matched = set()
+    for name in spec.presets:
+        p = presets.get(name)
+        for label, cfg in p.runs:
+            if spec.agents and label not in spec.agents:
+                continue
+            matched.add(label)
+            if spec.seeds is not None:
+                cfg = cfg.replace(seeds=tuple(range(spec.seeds)))
+            if spec.episodes is not None:
+                cfg = cfg.replace(protocol=cfg.protocol.replace(episodes=spec.episodes))
+            try:
+                cfg = presets.apply_overrides(cfg, list(spec.overrides))
+            except ConfigError as e:
+                raise ConfigError(f"preset {name} agent {label}: {e}") from None
+            canon = canonical(cfg)
+            key = fingerprint(canon.to_dict())
+            jobs.setdefault(key, (f"{p.name}-{label}", canon, []))[2].append(Member(p.name, label, cfg))
+    missing = sorted(set(spec.agents) - matched)
+    if missing:
+        raise ConfigError(f"grid: --agent {missing}: in none of the presets {list(spec.presets)}")
+    if not jobs:
+        raise ConfigError("grid: no agent to train")
+    return [Job(n, c, tuple(m)) for n, c, m in jobs.values()]

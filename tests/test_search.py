@@ -18,7 +18,6 @@ import cohac_jax
 from cohac_jax import ConfigError
 from cohac_jax.cli.main import app
 from cohac_jax.experiment import loop
-from cohac_jax.experiment import programs as protocol
 
 S = importlib.import_module("cohac_jax.tune.study")  # the module; cohac_jax.search is the function
 W = importlib.import_module("cohac_jax.tune.workers")
@@ -33,9 +32,9 @@ KW = dict(objective="matched_accuracy", batch_size=2, seeds=(0, 1))
 
 def _no_compile(monkeypatch):
     def refuse(*a, **k):
-        raise AssertionError("protocol.run was reached: the error came after compiling")
+        raise AssertionError("loop.run was reached: the error came after compiling")
 
-    monkeypatch.setattr(protocol, "run", refuse)
+    monkeypatch.setattr(loop, "run", refuse)
 
 
 @pytest.mark.parametrize(
@@ -76,7 +75,7 @@ def test_search_runs_each_batch_as_one_population(monkeypatch):
         calls.append((len(cfg.population), kw.get("check_divergence")))
         return real(cfg, **kw)
 
-    monkeypatch.setattr(protocol, "run", spy)
+    monkeypatch.setattr(loop, "run", spy)
     study = cohac_jax.search(BASE, SPACE, n_trials=4, sampler_seed=0, **KW)
     assert calls == [(2, False), (2, False)]  # 2 batches, each ONE run of a 2-setting population
     trials = study.get_trials()
@@ -114,7 +113,7 @@ def test_a_diverged_setting_fails_its_trial_only(tmp_path, monkeypatch):
     def boom(cfg, **kw):
         raise ZeroDivisionError("boom")
 
-    monkeypatch.setattr(protocol, "run", boom)
+    monkeypatch.setattr(loop, "run", boom)
     study = cohac_jax.search(BASE, SPACE, n_trials=4, **KW)
     assert [t.state for t in study.trials] == [TrialState.FAIL] * 4
     assert "ZeroDivisionError: boom" in study.trials[0].user_attrs["fail_reason"]
@@ -123,15 +122,15 @@ def test_a_diverged_setting_fails_its_trial_only(tmp_path, monkeypatch):
 WORKER = """
 import sys, time
 from cohac_jax import search
-from cohac_jax.experiment import presets
-real = protocol.run
+from cohac_jax.experiment import loop, presets
+real = loop.run
 calls = []
 def run(cfg, **kw):  # the second batch hangs, so the kill lands while its trials are RUNNING
     calls.append(1)
     if len(calls) > 1:
         time.sleep(600)
     return real(cfg, **kw)
-protocol.run = run
+loop.run = run
 base = presets.get("quick-smoke").runs[0][1]
 search(base, {SPACE}, objective="matched_accuracy", n_trials=4, batch_size=2, storage=sys.argv[1], study_name="r")
 """
@@ -160,7 +159,7 @@ def test_kill_9_mid_batch_then_rerun_finishes_exactly_n_trials(tmp_path, monkeyp
         p.wait()
     calls = []
     real = loop.run
-    monkeypatch.setattr(protocol, "run", lambda cfg, **kw: calls.append(1) or real(cfg, **kw))
+    monkeypatch.setattr(loop, "run", lambda cfg, **kw: calls.append(1) or real(cfg, **kw))
     study = cohac_jax.search(BASE, SPACE, n_trials=4, storage=storage, study_name="r", **KW)
     trials = study.get_trials()
     # the killed trials were rerun as themselves (same numbers, same params), nothing was added or lost

@@ -35,7 +35,7 @@ clean:
 
 .PHONY: sweep
 # make sweep: every preset at full size (GPU expected); make sweep SMOKE=1: the CPU-sized variants.
-# make sweep CPU=1 [JOBS=n]: the CPU-size grid (issue 19) in the background at nice 15, resumable (the same
+# make sweep CPU=1 [JOBS=n]: the CPU-size grid in the background at nice 15, resumable (the same
 # command continues it); log runs/sweep-cpu/sweep.log, finished tables in docs/results/cpu (docs/RESULTS.md).
 # On a new machine (runs/ gone) the jobs whose tables docs/results/cpu holds with the same config count as done.
 sweep: $(STAMP)

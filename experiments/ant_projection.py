@@ -9,7 +9,7 @@ agent's episodes run to the action budget, so that is an upper bound (trained ag
 At N = 1 the same chunk is also timed without updates, which gives the cost per action of the agent acting
 alone: the thesis protocol's 15 test phases x 2 modes x 200 greedy episodes are projected from it (upper
 bound again, every episode at the budget). With --wide-runs R, the ant's env step and the cohac agent acting are
-also timed against raw `mjx.step` at R runs (issue 6's 80% target at 4096 runs; `bench.training.bench_ant_step`,
+also timed against raw `mjx.step` at R runs (the 80% target at 4096 runs; `bench.training.bench_ant_step`,
 `bench.training.bench_ant_collect`). FILE is rewritten after each measurement.
 """
 

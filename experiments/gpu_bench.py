@@ -38,7 +38,7 @@ def main() -> None:
         ("ant_step", dict(runs=8 if q else 4096)),
         ("ant_collect", dict(runs=1, actions=10)),
         ("ant_collect", dict(runs=8 if q else 4096, actions=10)),
-        # the ant's wall time per training episode at envs_per_run N (issue 6): one run, N episodes side by side
+        # the ant's wall time per training episode at envs_per_run N: one run, N episodes side by side
         *[
             ("training", dict(name="ant", runs=1, episodes=n, envs_per_run=n, update_share=False, max_actions=ant_a))
             for n in ((1, 2) if q else (1, 16, 64))

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# One grid job spanning back-to-back device calls (issue 16's fallback): a process started in a session of
+# One grid job spanning back-to-back device calls (for a job longer than one call): a process started in a session of
 # its own (setsid) outlives the call while the machine stays warm (30 s idle limit, 30 min held), so each
 # call only polls it and copies back what it has. On the device, from the repository root:
 #
@@ -10,7 +10,7 @@
 # arguments; both modes then wait up to SECONDS (less if the job ends) and copy the job's archive
 # (grid.tar.gz, rewritten by the grid every 60 s), grid.json, claims.md and the logs into $OUT every 20 s,
 # so a call killed at its limit still returns the latest snapshot. The environment passes through, e.g. the
-# determinism check docs/RESULTS.md asks for (session 7: hac's GPU runs differed from call to call):
+# determinism check docs/RESULTS.md asks for (hac's GPU runs once differed from call to call):
 #   XLA_FLAGS=--xla_gpu_deterministic_ops=true bash experiments/gpu_detached.sh start 540 --presets fig5_3 --agents hac
 # What .whl must hold: the pendulum presets need only optuna and its dependencies (`import cohac_jax` imports
 # optuna; MuJoCo, MJX and Brax are imported only for the ant). With the committed tree at about 34 MB, the full set of

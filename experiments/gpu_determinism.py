@@ -1,4 +1,4 @@
-"""Is a GPU training run reproducible from process to process? (docs/RESULTS.md, session 7: hac's and cohac's
+"""Is a GPU training run reproducible from process to process? (docs/RESULTS.md: hac's and cohac's
 GPU tables differed between calls while ddpg's, flat CoHAC's and the oracle's matched byte for byte.)
 
     python experiments/gpu_determinism.py --out DIR [--copies 2] [--episodes 100] [--flags=--xla_... ...]
@@ -7,7 +7,7 @@ For every XLA_FLAGS setting, `copies` fresh processes train the same short run s
 fig5_3 preset's agent at thesis size, no persistent compile cache, so each process compiles and autotunes on
 its own while the others load the card, as the grid's programs do). Then every results table is hashed and
 compared across the copies of a setting and across settings; DIR/determinism.json gets the hashes, the first
-differing row of each differing table and the wall times. Session 8 (H200) ran it with `--flags=` (before the
+differing row of each differing table and the wall times. On an H200 (2026-12-16) it ran with `--flags=` (before the
 package set `--xla_gpu_deterministic_ops=true` itself: XLA's defaults, copies differed) and with that flag
 (identical); since then the package sets it (`cohac_jax.xla_flags`), so XLA's defaults need
 `--flags=--xla_gpu_deterministic_ops=false`.

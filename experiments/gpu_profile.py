@@ -1,4 +1,4 @@
-"""Where a GPU training step's time goes (issue 16), in one process meant for one GPU call.
+"""Where a GPU training step's time goes, in one process meant for one GPU call.
 
     python experiments/gpu_profile.py --out DIR [--quick] [--floor PATH_TO_step-floor-probe.py]
 
@@ -133,7 +133,7 @@ def precision_item(out: str, runs: int, episodes: int) -> None:
 
 
 def share_item(out: str, plan: list[tuple[int, int]], episodes: int) -> None:
-    """Several processes on one device (issue 16's grid): P processes of R runs each, started together."""
+    """Several processes on one device (as a grid would run): P processes of R runs each, started together."""
     recs = []
     env = dict(os.environ, XLA_PYTHON_CLIENT_PREALLOCATE="false")
     for runs, procs in plan:

@@ -76,7 +76,7 @@ def _differ(a, b) -> tuple[int, int]:
 
 def learn_alone(a) -> None:
     """`learn_runs` alone (one episode's updates of every run, mode 0: the moduled level's module 0 trains) on rings
-    filled with random rows, vmapped against `lax.map` over runs: session 7's isolated measurement, today's code."""
+    filled with random rows, vmapped against `lax.map` over runs: the isolated measurement, on the current code."""
     cfg = dict(presets.get(a.preset).runs)[a.agent]
     agent = protocol.build_agent(cfg)
     h, runs = agent.hac, cfg.runs

@@ -4,7 +4,7 @@ wall seconds, to set beside the CPU-us per update, level and run inside the main
 
     python experiments/update_cpu_calibration.py
 
-Session 3 measured this program at 178.5 us per update (wall, idle 2-core CPU, the params-tree form then).
+Measured 2026-12-16: this program at 178.5 us per update (wall, idle 2-core CPU, the params-tree form then).
 """
 
 from __future__ import annotations

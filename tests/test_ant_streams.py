@@ -12,7 +12,7 @@ from cohac_jax.envs import make_env
 
 
 def _loop_rollouts(env, modes, episode_modes, seed):
-    """The random stream step by step (session 9's generator): the reference the one-rollout episodes must equal."""
+    """The random stream step by step (the earlier generator): the reference the one-rollout episodes must equal."""
     rng = np.random.default_rng(seed)
     models = ant_streams.mode_models(env, modes)
     a_lo, a_hi = np.asarray(env.action_space.low), np.asarray(env.action_space.high)
@@ -108,5 +108,5 @@ def test_scripted_ant_stream_is_a_benchmark_stream(tmp_path):
     s = make_stream(spec, [0], str(tmp_path))
     assert s.obs.shape == (1, 6, 29) and list(s.mode[0]) == [0] * 3 + [1] * 3 and s.end[0].sum() == 2
     assert spec.key() != dataclasses.replace(spec, policy="random").key()
-    assert spec.key() != "9ac248e128114dff"  # session 10's mode-blind gait ("trot-1"): its cache files are not reused
+    assert spec.key() != "9ac248e128114dff"  # the earlier mode-blind gait ("trot-1"): its cache files are not reused
     assert sorted(np.load(tmp_path / f"{spec.key()}_0.npz").files) == ["action", "end", "mode", "next_obs", "obs"]

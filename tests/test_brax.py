@@ -1,4 +1,4 @@
-"""Our envs under Brax's interface and wrappers; Brax's own SAC and PPO under our protocol (issue 18).
+"""Our envs under Brax's interface and wrappers; Brax's own SAC and PPO under our protocol.
 
 Brax compiles its training loops slowly on a CPU: one module-level run of the `baselines-smoke` preset's two
 pendulum Brax agents (through the command line, as a user runs them) feeds every test of the runs."""
@@ -213,7 +213,7 @@ def test_episode_counted_runs_get_env_steps_from_their_training_lengths():
 def test_the_ant_traces_under_brax_wrappers_and_pmaps_with_other_axis_names():
     """Brax's SAC and PPO `pmap(env.reset)` (no axis name), then step the envs inside `pmap(..., axis_name='i')`.
     The ant's MJX model, cached on its first use inside the first pmap, must not carry that pmap's mesh into the
-    second (issue 18: "context mesh AbstractMesh('i': 1) should match the aval mesh ..."). Tracing shows it:
+    second (Brax: "context mesh AbstractMesh('i': 1) should match the aval mesh ..."). Tracing shows it:
     nothing here compiles."""
     from cohac_jax.envs import ant_reacher
 

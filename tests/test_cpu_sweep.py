@@ -1,4 +1,4 @@
-"""The CPU-size grid (issue 19): the -cpu presets, shared agents trained once, a resumable sweep that collects
+"""The CPU-size grid: the -cpu presets, shared agents trained once, a resumable sweep that collects
 tables and figures."""
 
 import dataclasses

@@ -1,4 +1,4 @@
-"""`cohac grid`: jobs resolved once per distinct agent, trained side by side, tables per preset (issue 16).
+"""`cohac grid`: jobs resolved once per distinct agent, trained side by side, tables per preset.
 
 The end-to-end grid is tiny: fig5_3-smoke's hac and ddpg and fig5_5-smoke's hac (the same program as
 fig5_3's: its detector section is unused), 2 seeds, 4 episodes of 40 actions, two worker processes. Its agents

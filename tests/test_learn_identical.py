@@ -1,8 +1,8 @@
 """`hac.learning.learn`'s fast form (raveled Adam, rows drawn before the updates, the train mask after them, a moduled
 level's modules updated only where they train) computes what the plain form computes, bit for bit.
 
-The plain form, `hac.learning.learn_plain` (`learn` before session 7; what `learn` runs for target networks, whose
-soft updates the fast forms round differently), here with the DDPG step's own code before session 8 (`plain_update`;
+The plain form, `hac.learning.learn_plain` (`learn`'s earlier form; what `learn` runs for target networks, whose
+soft updates the fast forms round differently), here with the DDPG step's own earlier code (`plain_update`;
 the library's shares one step with `update_flat` now): per update, each module of every level samples its
 minibatch, updates its params trees with per-leaf Adam, and a module that does not train is masked back after every
 update. Every leaf of the state and every metric must be equal, not
@@ -37,7 +37,7 @@ def config(agent: str, **hac) -> ExperimentConfig:
 
 
 def plain_update(nets, ac, batch, hp):
-    """`hac.ddpg.LevelNets.update` as it was before session 8 (its own code, beside `update_flat`'s)."""
+    """`hac.ddpg.LevelNets.update` in its earlier form (its own code, beside `update_flat`'s)."""
     y = nets.td_target(ac, batch, hp.gamma)
     c_loss, c_grad = jax.value_and_grad(nets.critic_loss)(ac.critic, batch, y)
     c_dir, critic_opt = ADAM.update(c_grad, ac.critic_opt, ac.critic)

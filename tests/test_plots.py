@@ -331,7 +331,7 @@ def test_length_bands_stay_inside_the_action_budget():
 
 
 def test_agents_drawn_together_get_distinct_colours(tmp_path):
-    # beyond's figure drew cohac and its variants all in cohac's blue (the variant rule, session 13)
+    # beyond's figure drew cohac and its variants all in cohac's blue (the variant rule)
     labels = ["cohac", "cohac_double_q", "cohac_mid_level", "cohac_other", "hac"]
     runs = {
         a: str(make_results(tmp_path / a, "cohac" if a.startswith("cohac") else a, seed=i))

@@ -108,7 +108,7 @@ def test_ant_frames_show_the_goal_markers():
 
 
 def test_trained_policy_stream_is_the_policys_episodes(trained, tmp_path):
-    """`cohac detector-bench --policy DIR`'s `trained` stream (issue 15): rollouts of the checkpoint's agent, each
+    """`cohac detector-bench --policy DIR`'s `trained` stream: rollouts of the checkpoint's agent, each
     transition the pendulum's physics under the mode it is labelled with, episodes back to back."""
     from cohac_jax.bench import streams
     from cohac_jax.envs import make_env

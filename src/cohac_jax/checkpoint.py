@@ -28,7 +28,7 @@ class CheckpointError(RuntimeError):
 
 # orbax's save of one CheckpointManager, started from two threads of a process within milliseconds (`cohac grid`
 # runs one job per thread), timed out waiting for its own barrier key ('awaitable_signals_contract_N/
-# step_directory_creation'; session 6): its signalling is per process, not per manager. Saves are serialised.
+# step_directory_creation'; seen 2026-12-16): its signalling is per process, not per manager. Saves are serialised.
 _ORBAX = threading.RLock()
 
 
@@ -47,9 +47,9 @@ def _unpack(restored: PyTree, like: PyTree) -> PyTree:
 # the value that leaves every computation as it was; tests/test_fingerprint.py pins every preset's fingerprints.
 NEUTRAL_FIELDS: dict[tuple[str, str], Any] = {
     ("env", "mode_table"): None,  # a named mode set: as before mode tables existed
-    ("detector", "spawn_test"): "thesis",  # the thesis's window test (detector_action: issue 15)
+    ("detector", "spawn_test"): "thesis",  # the thesis's window test (detector.action: the other)
     ("detector", "action_rho"): 0.5,
-    ("detector", "action_rows"): (),  # every obs row (issue 15, session 9)
+    ("detector", "action_rows"): (),  # every obs row (the action-response test's rows)
 }
 
 

@@ -22,8 +22,8 @@ Policies:
             controller knows its mode, as the pendulum's script does and as a trained per-mode CoHAC actor
             would: its command is the mode's per-motor sign x the gait, so the motors receive the same torques
             and the ant reaches its goal in every mode (within a few hundred actions); the modes differ only
-            in how the action moves the state, which is what the detector must see (session 11, the lead's
-            decision; session 10's mode-blind gait never ended a flipped-mode episode).
+            in how the action moves the state, which is what the detector must see (an earlier
+            mode-blind gait never ended a flipped-mode episode).
 No trained ant policy yet (it needs a trained ant HAC checkpoint: a GPU run).
 """
 

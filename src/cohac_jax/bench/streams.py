@@ -106,7 +106,7 @@ class StreamSpec:
             d["engine"] = "mujoco-c"  # `bench.ant_streams` (the pendulum's keys are unchanged)
         if self.env == "ant_reacher" and self.policy == "scripted":
             d["engine"] = "mujoco-c"
-            # `bench.ant_streams.gait_action`: rename when the gait changes (trot-1: session 10's mode-blind gait)
+            # `bench.ant_streams.gait_action`: rename when the gait changes (trot-1: the earlier mode-blind gait)
             d["script"] = "trot-2-mode-aware"
         if self.policy_dir:  # the policy is the newest checkpoint: name it by its config and step
             d["policy_dir"] = _policy_id(self.policy_dir)

@@ -1,6 +1,6 @@
 """Benchmarks: what one compiled training chunk costs, per run and summed over runs.
 
-Workloads (issue 6):
+Workloads:
   thesis-pendulum     3-level CoHAC, SPEC defaults, 2-mode pendulum
   reference-pendulum  the public PyTorch HAC port's pendulum example: 2 levels, H = 20, 2 x 64 networks,
                       100 updates of batch 100 per level per episode, gamma 0.95 (plain HAC)
@@ -326,7 +326,7 @@ def bench_update_roofline(name: str = "reference-pendulum", n: int = 200) -> dic
     }
 
 
-# ---- HLO op counts (issue 16): what a compiled step launches, countable on any backend ----
+# ---- HLO op counts: what a compiled step launches, countable on any backend ----
 
 _TRIVIAL_OPS = frozenset({"parameter", "get-tuple-element", "tuple", "constant", "bitcast"})
 

@@ -2,7 +2,7 @@
 
 A preset names the agents (or labelled variants) it compares and the config sections they share;
 its `[smoke]` table holds the overrides of its tiny variant, listed as `<name>-smoke`, and its optional `[cpu]`
-table those of its CPU-size variant (the thesis protocol with a smaller agent, issue 19), listed as
+table those of its CPU-size variant (the thesis protocol with a smaller agent), listed as
 `<name>-cpu`. Keys are checked strictly: an unknown key is an error that names it and lists the allowed ones.
 
     figure = "5.3"

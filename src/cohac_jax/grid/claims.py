@@ -1,4 +1,4 @@
-"""The thesis's claims at CPU size (issue 19): one markdown row per claim from the -cpu grid's tables.
+"""The thesis's claims at CPU size: one markdown row per claim from the -cpu grid's tables.
 
     python -m cohac_jax.grid.claims docs/results/cpu     # the committed tables of finished agents
     python -m cohac_jax.grid.claims runs/sweep-cpu       # a sweep directory: running agents too

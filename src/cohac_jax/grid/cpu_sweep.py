@@ -1,4 +1,4 @@
-"""The CPU-size grid (issue 19): every `-cpu` preset's agents, each distinct run trained once, resumable.
+"""The CPU-size grid: every `-cpu` preset's agents, each distinct run trained once, resumable.
 
 Presets share agents (fig5_3's cohac is fig5_6's, fig5_12's `cohac_linear`, fig5_13's and beyond's cohac), so
 the unit of work is a *job*: one distinct run config with the (preset, label) pairs that use it. A job trains

@@ -5,7 +5,7 @@
 How the device is shared: every compiled program in one worker process, one thread each (`--procs N`
 spreads them over N processes instead). Several processes on one GPU are a loss: four 1-run processes on an
 H200 each ran 6.6x slower than one alone, 0.6x the summed throughput (`experiments/gpu_profile.py` share
-item, session 5). In one process the programs' kernels share the device's stream, so one program's kernels
+item, measured 2026-12-16). In one process the programs' kernels share the device's stream, so one program's kernels
 can run while another's host thread waits on its loop predicate (not yet measured on a GPU). Programs are as
 large as the grid allows: an agent that several presets share (identical config once the sections it
 ignores are normalised: `canonical`) is one program whose tables go to every preset that names it. The

@@ -2,7 +2,7 @@
 
 `cohac grid --precompile` starts one process per job doing this before the grid's own process starts: XLA
 compiles on host threads, and a dozen programs lowered and compiled from the threads of one process took
-about 480 s on an H200 machine's 16 cores (session 6), while separate processes compile side by side. The
+about 480 s on an H200 machine's 16 cores (measured 2026-12-16), while separate processes compile side by side. The
 grid's process then finds every program in the cache (`JAX_COMPILATION_CACHE_DIR`) and only loads it.
 
 The programs are lowered from the same arguments `experiment.loop.run` passes (the initial state, each distinct

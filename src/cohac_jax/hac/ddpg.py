@@ -146,12 +146,12 @@ class LevelNets:
     def flat_updates(self) -> bool:
         """Whether `hac.learn` carries the raveled form. Not with two critics nor target networks: there the raveled
         form rounds the output biases' gradient sums and the soft updates differently in a few last bits
-        (`tests/test_learn_identical.py`, session 7), and results must not change."""
+        (`tests/test_learn_identical.py`), and results must not change."""
         return not self.target_networks and self.n_critics == 1
 
     def update_flat(self, ac: FlatActorCritic, batch: Transition, hp: DdpgHyper) -> tuple[FlatActorCritic, dict]:
         """`update` on raveled vectors (`flatten`; one critic, no target networks): Adam is elementwise, so one op
-        per vector instead of one per leaf gives the same numbers with fewer ops (docs/performance.md, session 7)."""
+        per vector instead of one per leaf gives the same numbers with fewer ops (docs/performance.md)."""
         if not self.flat_updates:
             raise ValueError("update_flat: two critics and target networks update with `update` (flat_updates)")
         ua, uc = self._unravel

@@ -36,9 +36,9 @@ def learn(
     same keys and values as drawing them inside), and the train mask applied once after them (a module that does
     not train ends where it started, as when every update was masked). The single-module levels update in one
     scan; a moduled level updates only the modules that train, one after another (`_moduled`), instead of all of
-    them masked. `tests/test_learn_identical.py` checks it against the form before session 7, every update masked.
+    them masked. `tests/test_learn_identical.py` checks it against its earlier form, every update masked.
     With target networks, `learn_plain`: this form rounds their soft updates differently in a few last bits (the
-    raveled one in session 7; the params-tree one too, session 8: 1 of 97 leaves of that test's CoHAC level)."""
+    raveled form; the params-tree form too: 1 of 97 leaves of that test's CoHAC level)."""
     if any(lv.nets.target_networks for lv in hac.levels):
         return learn_plain(hac, agent, trains, key, n_updates)
     cfg = hac.cfg
@@ -135,7 +135,7 @@ def _take(stack: PyTree, m: Array | int) -> PyTree:
 def learn_plain(
     hac: Hac, agent: AgentState, trains: tuple[Array, ...], key: Array, n_updates: int | None = None
 ) -> tuple[AgentState, dict]:
-    """`learn` as it was before session 7 (params trees, per-leaf Adam, sampling inside the scan, every module
+    """`learn` in its earlier form (params trees, per-leaf Adam, sampling inside the scan, every module
     updated and the train mask applied after every update): what `learn` runs for target networks."""
     cfg = hac.cfg
     ready = tuple(t & (b.size >= cfg.batch_size) for t, b in zip(trains, agent.buffers, strict=True))

@@ -68,7 +68,7 @@ def _color(label: str, i: int) -> str:
 def _colors(labels: Sequence[str]) -> dict[str, str]:
     """Each label's colour in one figure: its own (`_color`), unless another label of the figure has it already,
     then the first spare colour unused there. A variant label (`cohac_foo`) shares its base's colour only when the
-    base is not drawn beside it (session 13: beyond's cohac, cohac_double_q and cohac_mid_level were all blue)."""
+    base is not drawn beside it (until 2026-12-17 beyond's cohac, cohac_double_q and cohac_mid_level were all blue)."""
     out: dict[str, str] = {}
     used: set[str] = set()
     for label in labels:  # own palette entries first: they keep their colour whatever the order

@@ -187,7 +187,7 @@ def fig_generic(preset: Source, out: str | os.PathLike, stat: str = "mean") -> s
 
 
 def _fig_baselines(preset: Source, out: str | os.PathLike, stat: str = "mean") -> str:
-    """Success over env steps (issue 18's baselines preset): `plots.step_figure.fig_baselines`."""
+    """Success over env steps (the baselines preset): `plots.step_figure.fig_baselines`."""
     from cohac_jax.plots.step_figure import fig_baselines
 
     return fig_baselines(preset, out, stat)

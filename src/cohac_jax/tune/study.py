@@ -1,4 +1,4 @@
-"""Hyper-parameter search (issue 7): Optuna's ask/tell driving populations.
+"""Hyper-parameter search: Optuna's ask/tell driving populations.
 
 Each batch of `batch_size` asked trials trains as ONE population (`experiment.loop.run` with `population=` the
 trials' params): settings x seeds in one compiled program, so a batch costs about one run on a GPU and every

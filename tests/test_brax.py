@@ -151,7 +151,7 @@ def smoke(tmp_path_factory):
 def _protocol_columns() -> list[str]:
     m = {"success": np.zeros((2, 1, 1)), "length": np.zeros((2, 1, 1))}
     rows = R.test_rows(m, (0,), 0, 0, 0)
-    return list(loop._with_setting(rows, config.ExperimentConfig(seeds=(0,))).columns)
+    return list(loop.with_setting(rows, config.ExperimentConfig(seeds=(0,))).columns)
 
 
 @pytest.mark.slow

@@ -102,7 +102,7 @@ def test_progress_line_and_bar_tell_the_same_facts(tmp_path):
     """Both views are built from one `_facts`: done / slowest / projection / failed / cut agree (the bar once
     lacked the jobs cut at the budget)."""
     jobs = plan.resolve(SPEC)
-    states = [status._JobState(j, str(tmp_path)) for j in jobs]
+    states = [status.JobState(j, str(tmp_path)) for j in jobs]
     for i, s in enumerate(states):
         os.makedirs(s.dir, exist_ok=True)
         recs = [{"event": "start", "t": 100.0}]
@@ -115,8 +115,8 @@ def test_progress_line_and_bar_tell_the_same_facts(tmp_path):
             f.write("".join(json.dumps(r) + "\n" for r in recs))
         s.poll()
     states[0].status = "cut"  # as run_grid marks a job it terminated at the budget
-    line = status._progress_line(states, 100.0, 500.0)
-    done, parts, finish_t = status._progress_bar(states, 500.0)
+    line = status.progress_line(states, 100.0, 500.0)
+    done, parts, finish_t = status.progress_bar(states, 500.0)
     cut = f"cut at the budget: {[states[0].job.name]}"
     assert cut in line and cut in parts
     assert "jobs done 1/2" in line and "jobs done 1/2" in parts

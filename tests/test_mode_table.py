@@ -232,4 +232,4 @@ def test_four_mode_table_end_to_end(tmp_path):
     per_mode = success.fig_5_9(str(tmp_path), tmp_path / "per_mode.png")
     trace = plots_modes.fig_5_7(str(tmp_path), tmp_path / "trace.png")
     assert os.path.getsize(per_mode) > 10_000 and os.path.getsize(trace) > 10_000
-    assert data._mode_label(stored, 2) == "mode 2 (length 1, torque_sign 1)"
+    assert data.mode_label(stored, 2) == "mode 2 (length 1, torque_sign 1)"

@@ -53,7 +53,7 @@ def test_two_runs_cannot_share_an_output_directory(tmp_path):
         with pytest.raises(loop.RunDirError, match="in use by another run"):
             loop.run(tiny("hac"), out=str(tmp_path), progress=False)
     finally:
-        loop._unlock(lock)
+        loop.unlock(lock)
     assert not os.path.exists(tmp_path / "train.csv")
 
 

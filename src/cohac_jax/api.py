@@ -176,7 +176,7 @@ def evaluate(result: Results, episodes_per_mode: int = 200, phase: int = 10_000)
         protocol.test_keys(cfg, phase),
     )
     m = jax.tree_util.tree_map(np.asarray, m)
-    return loop._with_setting(results.test_rows(m, cfg.run_seeds, phase, int(cfg.protocol.episodes), chunk=-1), cfg)
+    return loop.with_setting(results.test_rows(m, cfg.run_seeds, phase, int(cfg.protocol.episodes), chunk=-1), cfg)
 
 
 def load(path: str) -> Results:

@@ -350,7 +350,7 @@ def run(
 
     `resume`: keep the seeds that finished (all phases in tests.csv), train the rest. Other keyword arguments of
     `experiment.loop.run` (checkpoint_every, checkpoint, devices) are accepted and do not apply."""
-    from cohac_jax.experiment.loop import _unlock, finish, open_dir
+    from cohac_jax.experiment.loop import finish, open_dir, unlock
     from cohac_jax.results import ResultsStore, summarize
 
     if not isinstance(cfg, BraxExperimentConfig):
@@ -385,5 +385,5 @@ def run(
 
             train_seed(cfg, r, on_phase)
     finally:
-        _unlock(lock)
+        unlock(lock)
     return finish(cfg, store, summarize(store, cfg.env.n_modes), out, None, t0, 1)

@@ -131,12 +131,12 @@ def run(
                 if c.kind == "train" and state.tracker is not None:
                     check_finite({"detector.lam": np.asarray(state.tracker.lam)[None]}, c, seeds)
             if c.kind == "train":
-                store.add("train", _with_setting(train_rows(m, seeds, c.start, k), cfg))
-                store.add("windows", _with_setting(window_rows(m, seeds, c.start, k), cfg))
+                store.add("train", with_setting(train_rows(m, seeds, c.start, k), cfg))
+                store.add("windows", with_setting(window_rows(m, seeds, c.start, k), cfg))
                 shown.update(live=P.live_modules(state.tracker), train=float(m["success"].mean()))
                 bar.update(c.start + c.n, P.status_parts(**shown))
             else:
-                store.add("tests", _with_setting(test_rows(m, seeds, c.n, c.start, k), cfg))
+                store.add("tests", with_setting(test_rows(m, seeds, c.n, c.start, k), cfg))
                 compiled = "test" not in shown  # this session's first test phase paid its compile
                 shown["test"] = P.test_success(m)
                 bar.update(c.start, P.status_parts(**shown), force=True, compiled=compiled)
@@ -150,7 +150,7 @@ def run(
         bar.close()
         if ckpt is not None:
             ckpt.close()
-        _unlock(lock)
+        unlock(lock)
     summary = summarize(store, cfg.env.n_modes)
     if cfg.population:
         summary["settings"] = [
@@ -184,7 +184,7 @@ def finish(cfg, store, summary: dict, out: str | None, state: Any, t0: float, de
     }
 
 
-def _with_setting(rows, cfg: ExperimentConfig):
+def with_setting(rows, cfg: ExperimentConfig):
     """Tag table rows with the population setting of their run."""
     if len(rows):
         rows.insert(rows.columns.get_loc("run") + 1, "setting", np.asarray(cfg.run_settings)[rows["run"].to_numpy()])
@@ -192,12 +192,12 @@ def _with_setting(rows, cfg: ExperimentConfig):
 
 
 def open_dir(out: str, cfg, resume: bool):
-    """Lock `out` and check (resume) or write its config.json; returns the lock (release it with `_unlock`)."""
+    """Lock `out` and check (resume) or write its config.json; returns the lock (release it with `unlock`)."""
     lock = _lock(out)
     try:
         _prepare_dir(out, cfg, resume)
     except BaseException:
-        _unlock(lock)
+        unlock(lock)
         raise
     return lock
 
@@ -216,7 +216,7 @@ def _lock(out: str):
     return f
 
 
-def _unlock(f) -> None:
+def unlock(f) -> None:
     if f is not None:
         import fcntl
 

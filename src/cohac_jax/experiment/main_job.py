@@ -118,7 +118,7 @@ def figures(run_dir: str, out_dir: str | None = None, trace_seed: int = 0) -> li
     cfg = next(iter(runs.values()))["config"]
     episodes = int(cfg["protocol"]["episodes"])
     n_modes = int(max(r["tests"]["mode"].max() for r in runs.values() if len(r["tests"])) + 1)
-    title = f"{data._env_title(cfg, n_modes)}; shaded: episodes trained in that mode"
+    title = f"{data.env_title(cfg, n_modes)}; shaded: episodes trained in that mode"
     written = []
     for name, draw in (("success", success.success_over_training), ("length", success.length_over_training)):
         fig, axes = style._new(1, n_modes)

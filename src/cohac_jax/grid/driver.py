@@ -25,7 +25,7 @@ Tables are rewritten after every chunk (a preset's tables are hard links to its 
 copy and an archive stores them once); a job stopped by the budget or killed keeps its longest prefix.
 
 The stages: what to train (`Spec`, `resolve`, the jobs) is in `grid.plan`, what the driver reads and shows of each
-job (`_JobState`, table exports, projections, the progress line and grid.json) in `grid.status`; this module is the
+job (`JobState`, table exports, projections, the progress line and grid.json) in `grid.status`; this module is the
 driver (directories, worker processes, budget, finish).
 """
 
@@ -42,10 +42,10 @@ from typing import Any
 from cohac_jax.config import ConfigError
 from cohac_jax.grid.plan import Job, Spec, resolve
 from cohac_jax.grid.status import (
-    _JobState,
-    _progress_bar,
-    _progress_line,
+    JobState,
     _record,
+    progress_bar,
+    progress_line,
 )
 
 
@@ -129,7 +129,7 @@ def run_grid(
     if budget_s is not None and budget_s <= reserve_s:
         raise ConfigError(f"grid: --budget-s = {budget_s} is invalid: allowed more than the reserve {reserve_s} s")
     _prepare(spec, jobs, out, resume)
-    states = [_JobState(j, out) for j in jobs]
+    states = [JobState(j, out) for j in jobs]
     for s in states:
         if resume:
             s.poll()  # earlier sessions' chunks count as done
@@ -169,11 +169,11 @@ def run_grid(
             gridlog.flush()
             low = min(s.done_chunks for s in states)
             if bar.mode == "bar":
-                done, parts, finish_t = _progress_bar(states, budget_s)
+                done, parts, finish_t = progress_bar(states, budget_s)
                 bar.update(done, parts, finish_t=finish_t, estimate=False)
             elif progress and (low > shown or any(s.status in ("error",) for s in changed)):
                 shown = low
-                echo(_progress_line(states, t0, budget_s))
+                echo(progress_line(states, t0, budget_s))
             if changed:
                 atomic_write_json(os.path.join(out, "grid.json"), _record(spec, states, t0, procs, budget_s, False))
             if not alive:
@@ -209,7 +209,7 @@ def run_grid(
             s.error = f"terminated at the budget {'while compiling' if s.done_chunks == 0 else 'inside a chunk'}"
         elif s.status in ("waiting", "running"):  # its worker ended without a record: killed or crashed
             s.status, s.error = "error", f"worker ended (exit status {rc[s.job.name]}) without finishing"
-    echo(_progress_line(states, t0, budget_s))
+    echo(progress_line(states, t0, budget_s))
     F.finish_members(states, out)
     t_fig = time.time()
     if figures:

@@ -50,7 +50,7 @@ def remaining_s(chunks: list, done: int, costs: dict[str, float | None]) -> tupl
 # ----------------------------------------------------------------------------------------------
 # One job as the driver sees it: its records, its tables exported to its members
 # ----------------------------------------------------------------------------------------------
-class _JobState:
+class JobState:
     """What the driver knows of one job, from its progress.jsonl."""
 
     def __init__(self, job: Job, out: str):
@@ -146,7 +146,7 @@ class _Facts:
     cut: list[str]
 
 
-def _facts(states: list[_JobState]) -> _Facts:
+def _facts(states: list[JobState]) -> _Facts:
     low = min(states, key=lambda s: (s.episodes_done / s.job.config.protocol.episodes, s.done_chunks))
     least = min(states, key=lambda s: s.done_chunks)
     ends = [s.finish_at() for s in states]
@@ -171,7 +171,7 @@ def _tail(f: _Facts, budget_s: float | None) -> list[str]:
     )
 
 
-def _progress_line(states: list[_JobState], t0: float, budget_s: float | None) -> str:
+def progress_line(states: list[JobState], t0: float, budget_s: float | None) -> str:
     f = _facts(states)
     proj = "compiling" if f.finish_t is None else f"{f.finish_t - t0:.0f} s"
     if f.finish_t is not None and not f.tested:
@@ -187,7 +187,7 @@ def _progress_line(states: list[_JobState], t0: float, budget_s: float | None) -
     )
 
 
-def _progress_bar(states: list[_JobState], budget_s: float | None) -> tuple[int, list[str], float | None]:
+def progress_bar(states: list[JobState], budget_s: float | None) -> tuple[int, list[str], float | None]:
     """The grid bar's episodes done (all jobs), its facts and the projected finish (unix time; None while a job
     has no measured chunk)."""
     f = _facts(states)
@@ -199,7 +199,7 @@ def _progress_bar(states: list[_JobState], budget_s: float | None) -> tuple[int,
     return sum(s.episodes_done for s in states), parts + _tail(f, budget_s), f.finish_t
 
 
-def _record(spec: Spec, states: list[_JobState], t0: float, procs, budget_s, final: bool) -> dict:
+def _record(spec: Spec, states: list[JobState], t0: float, procs, budget_s, final: bool) -> dict:
     ends = [s.finish_at() for s in states]
     presets_seen: dict[str, ExperimentConfig] = {}
     for s in states:

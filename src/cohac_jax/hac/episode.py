@@ -46,7 +46,7 @@ from cohac_jax.hac.structure import (
     AgentState,
     Hac,
     TrainState,
-    _at_precision,
+    at_precision,
     build,
     init_train_state,
 )
@@ -81,7 +81,7 @@ def _inputs(hac: Hac, wiring: Wiring, true_mode: Array):
     return modules, context
 
 
-@_at_precision
+@at_precision
 def train_episode(hac: Hac, wiring: Wiring, state: TrainState, env_params: PyTree, true_mode: Array, n_envs: int = 1):
     """One training step of every run (batched state): collect, store, learn.
 
@@ -163,7 +163,7 @@ def _subgoal_hit_rate(hac: Hac, i: int, rows: Rows, n_rows: Array) -> Array:
     return jnp.sum(hit & valid, axis=1) / jnp.maximum(n_rows, 1)
 
 
-@_at_precision
+@at_precision
 def test_episode(
     hac: Hac, wiring: Wiring, agent: AgentState, tracker_state: PyTree, env_params: PyTree, key: Array, true_mode: Array
 ):

@@ -131,7 +131,7 @@ def matmul_precision(cfg: HacConfig) -> str:
     return cfg.matmul_precision or MATMUL_DEFAULTS.get(jax.default_backend(), "float32")
 
 
-def _at_precision(fn):
+def at_precision(fn):
     """Trace `fn(hac, ...)` with every matmul (acting, updates) at the config's precision."""
 
     @wraps(fn)

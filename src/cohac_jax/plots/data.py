@@ -39,7 +39,7 @@ ALIASES: dict[str, tuple[str, ...]] = {
 _ENV_NAMES = {"pendulum": "Pendulum", "ant_reacher": "Ant Reacher", "ant": "Ant Reacher"}
 
 
-def _col(df: pd.DataFrame | None, key: str) -> str | None:
+def col(df: pd.DataFrame | None, key: str) -> str | None:
     """The column of `df` that holds canonical column `key` (see ALIASES), or None."""
     if df is None or not len(df.columns):
         return None
@@ -61,7 +61,7 @@ def _is_results_dir(path: str) -> bool:
     return os.path.isfile(os.path.join(path, "config.json"))
 
 
-def _as_results(x: Any) -> Results | None:
+def as_results(x: Any) -> Results | None:
     """A loaded results dict from a path or a dict (loaded already); None (and a warning) on failure."""
     if isinstance(x, Mapping) and ("tests" in x or "train" in x or "windows" in x):
         out = {t: x.get(t) if isinstance(x.get(t), pd.DataFrame) else pd.DataFrame() for t in R.TABLES}
@@ -116,7 +116,7 @@ def _groups(preset: Source) -> dict[str, dict[str, Any]]:
     return out
 
 
-class _Pick:
+class Pick:
     """The agents a figure wants, looked up in a preset by candidate labels; the missing ones are noted."""
 
     def __init__(self, preset: Source, wanted: Sequence[tuple[str, Sequence[str]]], figure: str):
@@ -127,7 +127,7 @@ class _Pick:
             got = None
             for c in (key, *candidates):
                 if c in avail:
-                    got = _as_results(avail[c])
+                    got = as_results(avail[c])
                     if got is not None:
                         break
             if got is None:
@@ -156,7 +156,7 @@ class _Pick:
 # config look-ups (tolerant: the resolved config's nesting may vary)
 
 
-def _find(cfg: Any, key: str) -> Any:
+def find(cfg: Any, key: str) -> Any:
     """Breadth-first search of nested dicts for `key`; None if absent."""
     todo = [cfg]
     while todo:
@@ -170,13 +170,13 @@ def _find(cfg: Any, key: str) -> Any:
     return None
 
 
-def _env_of(cfg: Mapping) -> Mapping:
+def env_of(cfg: Mapping) -> Mapping:
     env = cfg.get("env") if isinstance(cfg, Mapping) else None
     return env if isinstance(env, Mapping) else {}
 
 
 def _switch_every(cfg: Mapping) -> int | None:
-    v = _env_of(cfg).get("switch_every", _find(cfg, "switch_every"))
+    v = env_of(cfg).get("switch_every", find(cfg, "switch_every"))
     return int(v) if isinstance(v, int | float) and v > 0 else None
 
 
@@ -184,34 +184,34 @@ def _episodes(cfg: Mapping, res: Results | None = None) -> int | None:
     proto = cfg.get("protocol") if isinstance(cfg, Mapping) else None
     v = proto.get("episodes") if isinstance(proto, Mapping) else None
     if v is None:
-        v = _find(cfg, "episodes")
+        v = find(cfg, "episodes")
     if isinstance(v, int | float) and v > 0:
         return int(v)
     train = (res or {}).get("train")
-    ep = _col(train, "episode")
+    ep = col(train, "episode")
     return int(train[ep].max()) + 1 if ep else None
 
 
 def _n_modes(cfg: Mapping, res: Results | None = None) -> int:
-    modes = _env_of(cfg).get("modes")
+    modes = env_of(cfg).get("modes")
     if isinstance(modes, Sequence) and not isinstance(modes, str):
         return max(1, len(modes))
-    if isinstance(modes, str) and n_modes_of(_env_of(cfg)):  # a named set or a user's mode table
-        return n_modes_of(_env_of(cfg))
-    if isinstance(_find(cfg, "n_modes"), int):
-        return int(_find(cfg, "n_modes"))
+    if isinstance(modes, str) and n_modes_of(env_of(cfg)):  # a named set or a user's mode table
+        return n_modes_of(env_of(cfg))
+    if isinstance(find(cfg, "n_modes"), int):
+        return int(find(cfg, "n_modes"))
     n = 1
     for t, key in (("tests", "mode"), ("train", "true_mode"), ("windows", "true_mode")):
         df = (res or {}).get(t)
-        c = _col(df, key)
+        c = col(df, key)
         if c and len(df):
             n = max(n, int(df[c].max()) + 1)
     return n
 
 
-def _mode_label(cfg: Mapping, mode: int) -> str:
+def mode_label(cfg: Mapping, mode: int) -> str:
     """'mode 2', or with a user's mode table 'mode 2 (length 1)': the parameters that tell the modes apart."""
-    env = _env_of(cfg)
+    env = env_of(cfg)
     if not isinstance(env.get("mode_table"), Mapping):
         return f"mode {mode}"
     try:
@@ -220,21 +220,21 @@ def _mode_label(cfg: Mapping, mode: int) -> str:
         return f"mode {mode}"
 
 
-def _env_title(cfg: Mapping, n_modes: int | None = None) -> str:
-    name = _env_of(cfg).get("name")
+def env_title(cfg: Mapping, n_modes: int | None = None) -> str:
+    name = env_of(cfg).get("name")
     txt = _ENV_NAMES.get(str(name), str(name)) if name else ""
     if n_modes:
         txt = f"{txt} ({n_modes} mode{'s' if n_modes != 1 else ''})".strip()
     return txt
 
 
-def _window_size(cfg: Mapping) -> int | None:
+def window_size(cfg: Mapping) -> int | None:
     det = cfg.get("detector") if isinstance(cfg, Mapping) else None
-    v = det.get("window") if isinstance(det, Mapping) else _find(cfg, "window")
+    v = det.get("window") if isinstance(det, Mapping) else find(cfg, "window")
     return int(v) if isinstance(v, int | float) and not isinstance(v, bool) and v > 0 else None
 
 
-def _max_length(res: Results) -> float:
+def max_length(res: Results) -> float:
     """An episode's primitive-step ceiling (the action budget) from a run's config; inf where unknown."""
     env = (res.get("config") or {}).get("env") or {}
     if env.get("max_actions"):

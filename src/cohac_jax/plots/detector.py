@@ -13,9 +13,9 @@ from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from cohac_jax.plots.data import Results, Source, _as_results, _col, _env_title, _find, _groups, _n_modes, _Pick
+from cohac_jax.plots.data import Pick, Results, Source, _groups, _n_modes, as_results, col, env_title, find
 from cohac_jax.plots.modes import mode_trace
-from cohac_jax.plots.style import _band, _colors, _display, _finish, _panel, _plot_band, _save
+from cohac_jax.plots.style import _band, _colors, _display, _panel, _save, finish, plot_band
 from cohac_jax.plots.success import success_over_training
 
 log = logging.getLogger(__package__)  # the package's logger: warnings read `cohac_jax.plots` as before the split
@@ -33,9 +33,9 @@ def _nice_bin(n: int, target_bins: int) -> int:
 
 def _per_episode_window_stat(results_by_label: Mapping[str, Any], key: str, bin_episodes: int | None):
     for i, (label, res) in enumerate(results_by_label.items()):
-        res = _as_results(res)
+        res = as_results(res)
         w = None if res is None else res["windows"]
-        e, r, v = _col(w, "episode"), _col(w, "run"), _col(w, key)
+        e, r, v = col(w, "episode"), col(w, "run"), col(w, key)
         if not (e and r and v) or not len(w):
             log.warning("%s: no windows.csv '%s' column; skipped", label, key)
             continue
@@ -60,7 +60,7 @@ def module_loss(
     for _, label, table, bins in _per_episode_window_stat(results_by_label, "loss", bin_episodes):
         b = bins
         c, lo, hi = _band(table, stat)
-        _plot_band(
+        plot_band(
             ax, table.index.to_numpy(), c, lo, hi, _display(label, names), colors[label], clip=(0.0, np.inf)
         )  # a Huber loss is >= 0
         drawn.append(label)
@@ -71,7 +71,7 @@ def module_loss(
     if logy and c.size and c.min() > 0 and c.max() / c.min() > 10:  # log only where it spans a decade
         ax.set_yscale("log")
         ax.set_ylim(bottom=c.min() / 3)
-    _finish(ax, drawn, legend)
+    finish(ax, drawn, legend)
     return drawn
 
 
@@ -86,13 +86,13 @@ def live_modules_over_training(
     drawn, colors = [], _colors(list(results_by_label))
     for _, label, table, _ in _per_episode_window_stat(results_by_label, "n_live", bin_episodes):
         c, lo, hi = _band(table, "mean")
-        _plot_band(ax, table.index.to_numpy(), c, lo, hi, _display(label, names), colors[label])
+        plot_band(ax, table.index.to_numpy(), c, lo, hi, _display(label, names), colors[label])
         drawn.append(label)
     ax.set_xlabel("training episode")
     ax.set_ylabel("live detector modules")
     ax.set_ylim(bottom=0)
     ax.yaxis.get_major_locator().set_params(integer=True)
-    _finish(ax, drawn, legend)
+    finish(ax, drawn, legend)
     return drawn
 
 
@@ -100,11 +100,11 @@ def _trace_panel(ax: Axes, res: Results | None, run: int, letter: str, title: st
     """Panel `letter`: one run's mode trace, titled `title` (format fields: run, env) and its accuracy; where the
     agent is missing, an empty panel titled `empty`."""
     if res is None:
-        _finish(ax, [])
+        finish(ax, [])
         _panel(ax, letter, empty)
         return
     info = mode_trace(ax, res, run=run, n_modes=_n_modes(res["config"], res), title=False)
-    text = title.format(run=run, env=_env_title(res["config"]))
+    text = title.format(run=run, env=env_title(res["config"]))
     _panel(ax, letter, f"{text} (accuracy {100 * info['accuracy']:.1f}%)")
 
 
@@ -114,10 +114,10 @@ _UNKNOWN = ("cohac_5modules", "cohac_unknown", "cohac_unknown_modes", "cohac")
 def fig_5_11(preset: Source, out: str | os.PathLike, run: int = 0, stat: str = "mean") -> str:
     """Unknown number of modes (more modules allowed than modes): success vs the oracle, a mode trace of one
     run and, when windows.csv has it, the number of live modules."""
-    pick = _Pick(preset, [(_UNKNOWN[0], _UNKNOWN[1:]), ("oracle", ())], "5.11")
+    pick = Pick(preset, [(_UNKNOWN[0], _UNKNOWN[1:]), ("oracle", ())], "5.11")
     names = {_UNKNOWN[0]: "CoHAC, number of modes unknown"}
     res = pick.runs.get(_UNKNOWN[0])
-    has_live = res is not None and bool(_col(res["windows"], "n_live")) and len(res["windows"]) > 0
+    has_live = res is not None and bool(col(res["windows"], "n_live")) and len(res["windows"]) > 0
     fig = Figure(figsize=(16.5 if has_live else 12.5, 4.4), dpi=110, layout="constrained")
     FigureCanvasAgg(fig)
     widths = [1.0, 1.6] + ([0.9] if has_live else [])
@@ -128,13 +128,13 @@ def fig_5_11(preset: Source, out: str | os.PathLike, run: int = 0, stat: str = "
     _trace_panel(axes[1], res, run, "b", "Predicted vs true mode, run {run}", "Predicted vs true mode")
     if has_live:
         live_modules_over_training(axes[2], {_UNKNOWN[0]: res}, names=names, legend=False)
-        mm = _find(res["config"], "max_modules")
+        mm = find(res["config"], "max_modules")
         if isinstance(mm, int):
             axes[2].axhline(mm, color="gray", ls="--", lw=1, label=f"allowed ({mm})")
             axes[2].set_ylim(0, max(mm, axes[2].get_ylim()[1]) + 0.5)
             axes[2].legend(loc="lower right", fontsize="small")
         _panel(axes[2], "c", "Live modules")
-    return _save(fig, out, f"Figure 5.11: unknown number of modes: {_env_title(cfg, _n_modes(cfg, res))}", pick.missing)
+    return _save(fig, out, f"Figure 5.11: unknown number of modes: {env_title(cfg, _n_modes(cfg, res))}", pick.missing)
 
 
 _LINEAR = ("cohac_linear", ("linear", "cohac"))
@@ -148,12 +148,12 @@ def fig_5_12(preset: Source, out: str | os.PathLike, run: int = 0) -> str:
     panels = []
     missing: list[str] = []
     for g, found in groups.items():
-        pick = _Pick(found, [_LINEAR, _MLP], f"5.12{'/' + g if g else ''}")
+        pick = Pick(found, [_LINEAR, _MLP], f"5.12{'/' + g if g else ''}")
         missing += [f"{g}/{m}" if g else m for m in pick.missing]
         if pick.runs:
             panels.append((g, pick))
     if not panels:
-        panels = [("", _Pick({}, [], "5.12"))]
+        panels = [("", Pick({}, [], "5.12"))]
     ncols = len(panels) + 1
     fig = Figure(figsize=(5.2 * ncols + 1.5, 4.4), dpi=110, layout="constrained")
     FigureCanvasAgg(fig)
@@ -166,7 +166,7 @@ def fig_5_12(preset: Source, out: str | os.PathLike, run: int = 0) -> str:
     for ax, (g, pick) in zip(loss_axes, panels, strict=True):
         module_loss(ax, pick.runs, names=names)
         cfg = pick.any_config()
-        _panel(ax, next(letters), f"Active module loss: {_env_title(cfg) or g or 'env'}")
+        _panel(ax, next(letters), f"Active module loss: {env_title(cfg) or g or 'env'}")
     mlp = next(((g, p) for g, p in panels if "cohac_mlp" in p.runs), None)
     res = mlp[1].runs["cohac_mlp"] if mlp is not None else None
     _trace_panel(axes[1], res, run, "b", "MLP detector, run {run}: {env}", "MLP detector trace")
@@ -176,7 +176,7 @@ def fig_5_12(preset: Source, out: str | os.PathLike, run: int = 0) -> str:
 def fig_5_13(preset: Source, out: str | os.PathLike, run: int = 0, stat: str = "mean") -> str:
     """Persistent-buffer detector vs the chosen one: success, active-module loss, and a trace of the buffer
     variant."""
-    pick = _Pick(preset, [("cohac", ()), ("cohac_buffer", ("buffer",))], "5.13")
+    pick = Pick(preset, [("cohac", ()), ("cohac_buffer", ("buffer",))], "5.13")
     fig = Figure(figsize=(17.0, 4.4), dpi=110, layout="constrained")
     FigureCanvasAgg(fig)
     axes = fig.subplots(1, 3, gridspec_kw={"width_ratios": [1.0, 1.0, 1.5]})
@@ -189,5 +189,5 @@ def fig_5_13(preset: Source, out: str | os.PathLike, run: int = 0, stat: str = "
     _trace_panel(axes[2], res, run, "c", "Persistent-buffer detector, run {run}", "Persistent-buffer detector trace")
     cfg = pick.any_config()
     return _save(
-        fig, out, f"Figure 5.13: persistent-buffer detector: {_env_title(cfg, _n_modes(cfg, res))}", pick.missing
+        fig, out, f"Figure 5.13: persistent-buffer detector: {env_title(cfg, _n_modes(cfg, res))}", pick.missing
     )

@@ -13,8 +13,8 @@ import pandas as pd
 from matplotlib.axes import Axes
 from scipy.optimize import linear_sum_assignment
 
-from cohac_jax.plots.data import Source, _as_results, _col, _env_title, _n_modes, _Pick, _window_size
-from cohac_jax.plots.style import _PRED_COLOR, _TRUE_COLOR, _WRONG_COLOR, _display, _finish, _new, _save
+from cohac_jax.plots.data import Pick, Source, _n_modes, as_results, col, env_title, window_size
+from cohac_jax.plots.style import PRED_COLOR, TRUE_COLOR, WRONG_COLOR, _display, _new, _save, finish
 
 log = logging.getLogger(__package__)  # the package's logger: warnings read `cohac_jax.plots` as before the split
 
@@ -28,7 +28,7 @@ def episode_starts(lengths: Sequence[int] | np.ndarray) -> np.ndarray:
 def global_steps(train: pd.DataFrame, run: int = 0) -> pd.DataFrame:
     """One run's training episodes on the global-step axis: columns episode, start, end, length, true_mode
     and (when available) active_module, sorted by episode."""
-    e, r, n = _col(train, "episode"), _col(train, "run"), _col(train, "length")
+    e, r, n = col(train, "episode"), col(train, "run"), col(train, "length")
     if not (e and n):
         raise ValueError("train table needs 'episode' and 'length' columns")
     df = train if r is None else train[train[r] == run]
@@ -36,9 +36,9 @@ def global_steps(train: pd.DataFrame, run: int = 0) -> pd.DataFrame:
     out = pd.DataFrame({"episode": df[e].to_numpy(), "length": df[n].to_numpy(np.int64)})
     out["start"] = episode_starts(out["length"])
     out["end"] = out["start"] + out["length"]
-    t = _col(df, "true_mode")
+    t = col(df, "true_mode")
     out["true_mode"] = df[t].to_numpy(np.int64) if t else -1
-    a = _col(df, "active_module")
+    a = col(df, "active_module")
     if a:
         out["active_module"] = df[a].to_numpy(np.int64)
     else:
@@ -54,7 +54,7 @@ def place_windows(windows: pd.DataFrame, episodes: pd.DataFrame, window: int | N
     With the window size known, window k (0-based, counted over the run) closes at (k + 1) * window,
     clipped into the episode that logged it; otherwise the k windows of an episode are spread evenly
     over it, the last at its end. `episodes` is `global_steps(...)` of the same run."""
-    e = _col(windows, "episode")
+    e = col(windows, "episode")
     if e is None:
         raise ValueError("windows table needs an 'episode' column")
     ep = windows[e].to_numpy()
@@ -98,22 +98,22 @@ def trace_segments(
     true mode (-1) are never `wrong`."""
     windows = None
     if isinstance(data, pd.DataFrame):
-        if _col(data, "active") and not _col(data, "length"):
+        if col(data, "active") and not col(data, "length"):
             windows = data
         else:
             train = data
     else:
-        res = _as_results(data)
+        res = as_results(data)
         if res is None:
             raise ValueError("no results to trace")
-        window = window or _window_size(res["config"])
+        window = window or window_size(res["config"])
         train = res["train"] if train is None else train
-        if len(res["windows"]) and _col(res["windows"], "active"):
+        if len(res["windows"]) and col(res["windows"], "active"):
             windows = res["windows"]
     if windows is not None:
-        r = _col(windows, "run")
+        r = col(windows, "run")
         w = windows if r is None else windows[windows[r] == run]
-        act = w[_col(w, "active")].to_numpy(np.int64)
+        act = w[col(w, "active")].to_numpy(np.int64)
         if train is not None and len(train):
             eps = global_steps(train, run)
             ends = place_windows(w, eps, window)
@@ -129,7 +129,7 @@ def trace_segments(
         else:
             size = window or 1
             edges = np.arange(len(act) + 1, dtype=np.float64) * size
-            t = _col(w, "true_mode")
+            t = col(w, "true_mode")
             true = w[t].to_numpy(np.int64) if t else np.full(len(act), -1)
             mod = act
     else:
@@ -195,14 +195,14 @@ def mode_trace(
             where=np.repeat(wrong, 2),
             step=None,
             transform=ax.get_xaxis_transform(),
-            color=_WRONG_COLOR,
+            color=WRONG_COLOR,
             alpha=0.15,
             linewidth=0,
             label="detector wrong",
         )
-    ax.stairs(seg["true_mode"].to_numpy(), edges, baseline=None, color=_TRUE_COLOR, lw=3.0, label="true mode")
+    ax.stairs(seg["true_mode"].to_numpy(), edges, baseline=None, color=TRUE_COLOR, lw=3.0, label="true mode")
     ax.stairs(
-        seg["predicted"].to_numpy(), edges, baseline=None, color=_PRED_COLOR, lw=1.4, label="predicted (matched module)"
+        seg["predicted"].to_numpy(), edges, baseline=None, color=PRED_COLOR, lw=1.4, label="predicted (matched module)"
     )
     top = int(max(seg["predicted"].max(), n_true - 1))
     ticks = list(range(top + 1))
@@ -227,16 +227,16 @@ def mode_trace(
 
 
 def _trace_figure(preset: Source, out, figure: str, title: str, agent_candidates: Sequence[str], run: int) -> str:
-    pick = _Pick(preset, [(agent_candidates[0], agent_candidates[1:])], figure)
+    pick = Pick(preset, [(agent_candidates[0], agent_candidates[1:])], figure)
     fig, axes = _new(1, 1, width=11.0, height=3.8)
     res = next(iter(pick.runs.values()), None)
     if res is None:
-        _finish(axes[0, 0], [])
+        finish(axes[0, 0], [])
         return _save(fig, out, title, pick.missing)
     cfg = res["config"]
     mode_trace(axes[0, 0], res, run=run, n_modes=_n_modes(cfg, res))
     return _save(
-        fig, out, f"{title}: {_display(agent_candidates[0])}, {_env_title(cfg, _n_modes(cfg, res))}", pick.missing
+        fig, out, f"{title}: {_display(agent_candidates[0])}, {env_title(cfg, _n_modes(cfg, res))}", pick.missing
     )
 
 

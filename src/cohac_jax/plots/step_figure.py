@@ -41,17 +41,17 @@ def _curve(ax, tests: pd.DataFrame, mode: int | None, stat: str, label: str, col
     per_run = df.groupby(["after_episodes", "run"])["success"].mean().unstack("run").sort_index()
     x = df.groupby(["after_episodes", "run"])["env_steps"].first().unstack("run").sort_index().mean(axis=1)
     c, lo, hi = style._band(per_run, stat)
-    style._plot_band(ax, x.to_numpy(), c, lo, hi, label, color, clip=(0.0, 1.0), marker=".")
+    style.plot_band(ax, x.to_numpy(), c, lo, hi, label, color, clip=(0.0, 1.0), marker=".")
     return True
 
 
 def fig_baselines(preset: data.Source, out: str | os.PathLike, stat: str = "mean") -> str:
     """Success over env steps of every agent of the preset, one row of panels per env."""
-    found = {k: data._as_results(v) for k, v in data.discover(preset).items()}
+    found = {k: data.as_results(v) for k, v in data.discover(preset).items()}
     found = {k: v for k, v in found.items() if v is not None}
     by_env: dict[str, dict[str, dict]] = {}
     for label, res in found.items():
-        by_env.setdefault(str(data._env_of(res["config"]).get("name", "")), {})[label] = res
+        by_env.setdefault(str(data.env_of(res["config"]).get("name", "")), {})[label] = res
     n_modes = max([data._n_modes(r["config"], r) for r in found.values()] or [1])
     fig, axes = style._new(max(1, len(by_env)), 1 + n_modes if n_modes > 1 else 1)
     skipped = []
@@ -71,8 +71,8 @@ def fig_baselines(preset: data.Source, out: str | os.PathLike, stat: str = "mean
             ax.set_xlabel("env steps of training")
             ax.set_ylabel("test success rate")
             ax.set_ylim(-0.03, 1.03)
-            title = data._env_title(next(iter(runs.values()))["config"], n_modes) if runs else ""
+            title = data.env_title(next(iter(runs.values()))["config"], n_modes) if runs else ""
             ax.set_title(f"{title}: {'all modes' if mode is None else f'mode {mode}'}", fontsize="medium")
-            style._finish(ax, drawn)
+            style.finish(ax, drawn)
     label = "IQM" if stat == "iqm" else "mean, 95% t-interval"
     return style._save(fig, out, f"Success over env steps ({label})", [s + " (no step counts)" for s in skipped])

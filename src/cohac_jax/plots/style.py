@@ -51,9 +51,9 @@ _PALETTE = {
 _SPARE = ["tab:gray", "tab:olive", "tab:cyan", "tab:pink", "tab:brown", "gold", "navy", "teal", "maroon", "black"]
 
 
-_TRUE_COLOR = "tab:blue"
-_PRED_COLOR = "tab:orange"
-_WRONG_COLOR = "tab:red"
+TRUE_COLOR = "tab:blue"
+PRED_COLOR = "tab:orange"
+WRONG_COLOR = "tab:red"
 
 
 def _color(label: str, i: int) -> str:
@@ -107,7 +107,7 @@ def _band(per_run: pd.DataFrame, stat: str) -> tuple[np.ndarray, np.ndarray, np.
     return mean, mean - half, mean + half
 
 
-def _plot_band(
+def plot_band(
     ax: Axes, x, center, lo, hi, label: str, color: str, clip: tuple[float, float] | None = None, **kw
 ) -> None:
     ax.plot(x, center, label=label, color=color, lw=kw.pop("lw", 1.6), **kw)
@@ -118,7 +118,7 @@ def _plot_band(
         ax.fill_between(np.asarray(x)[ok], lo[ok], hi[ok], color=color, alpha=0.2, linewidth=0)
 
 
-def _finish(ax: Axes, drawn: Sequence[str], legend: bool = True, loc: str = "best") -> None:
+def finish(ax: Axes, drawn: Sequence[str], legend: bool = True, loc: str = "best") -> None:
     ax.grid(alpha=0.3)
     if drawn and legend:
         ax.legend(loc=loc, fontsize="small", framealpha=0.8)

@@ -15,29 +15,29 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from cohac_jax.plots.data import (
+    Pick,
     Source,
-    _as_results,
-    _col,
-    _env_title,
-    _max_length,
-    _mode_label,
     _n_modes,
-    _Pick,
+    as_results,
+    col,
     discover,
+    env_title,
+    max_length,
+    mode_label,
 )
-from cohac_jax.plots.style import _band, _colors, _display, _finish, _new, _panel, _plot_band, _save
+from cohac_jax.plots.style import _band, _colors, _display, _new, _panel, _save, finish, plot_band
 
 log = logging.getLogger(__package__)  # the package's logger: warnings read `cohac_jax.plots` as before the split
 
 
 def _test_curve(tests: pd.DataFrame, column: str, mode: int | None = None) -> pd.DataFrame | None:
     """(after_episodes x run) table of a tests.csv column, averaged over modes (or one mode)."""
-    x, r, v = _col(tests, "after_episodes"), _col(tests, "run"), _col(tests, column)
+    x, r, v = col(tests, "after_episodes"), col(tests, "run"), col(tests, column)
     if tests is None or not len(tests) or not (x and r and v):
         return None
     df = tests
     if mode is not None:
-        m = _col(tests, "mode")
+        m = col(tests, "mode")
         if m is None:
             return None
         df = df[df[m] == mode]
@@ -57,14 +57,14 @@ def _curves(
 ) -> list[str]:
     drawn, colors = [], _colors(list(results_by_label))
     for label, res in results_by_label.items():
-        res = _as_results(res)
+        res = as_results(res)
         table = None if res is None else _test_curve(res["tests"], column, mode)
         if table is None:
             log.warning("%s: no test phases with '%s'; skipped", label, column)
             continue
         c, lo, hi = _band(table, stat)
-        clip = (0.0, 1.0) if column == "success" else (0.0, _max_length(res))
-        _plot_band(ax, table.index.to_numpy(), c, lo, hi, _display(label, names), colors[label], clip=clip, **kw)
+        clip = (0.0, 1.0) if column == "success" else (0.0, max_length(res))
+        plot_band(ax, table.index.to_numpy(), c, lo, hi, _display(label, names), colors[label], clip=clip, **kw)
         drawn.append(label)
     return drawn
 
@@ -87,7 +87,7 @@ def success_over_training(
     ax.set_xlabel("training episodes")
     ax.set_ylabel("test success rate" + (f", mode {mode}" if mode is not None else ""))
     ax.set_ylim(-0.03, 1.03)
-    _finish(ax, drawn, legend)
+    finish(ax, drawn, legend)
     return drawn
 
 
@@ -105,14 +105,14 @@ def length_over_training(
     ax.set_xlabel("training episodes")
     ax.set_ylabel("test episode length (primitive steps)")
     ax.set_ylim(bottom=0)
-    _finish(ax, drawn, legend)
+    finish(ax, drawn, legend)
     return drawn
 
 
 def _success_length(preset: Source, out, figure: str, title: str, wanted, names=None, stat: str = "mean") -> str:
-    pick = _Pick(preset, wanted, figure)
+    pick = Pick(preset, wanted, figure)
     cfg = pick.any_config()
-    env = _env_title(cfg, _n_modes(cfg, next(iter(pick.runs.values()), None)) if pick.runs else None)
+    env = env_title(cfg, _n_modes(cfg, next(iter(pick.runs.values()), None)) if pick.runs else None)
     fig, axes = _new(1, 2)
     success_over_training(axes[0, 0], pick.runs, stat=stat, names=names)
     _panel(axes[0, 0], "a", "Success rate")
@@ -147,7 +147,7 @@ def fig_5_8(preset: Source, out: str | os.PathLike, stat: str = "mean") -> str:
 
 def fig_5_9(preset: Source, out: str | os.PathLike, stat: str = "mean") -> str:
     """3-mode pendulum, cohac vs oracle: success overall and episode length (top), success per mode (bottom)."""
-    pick = _Pick(preset, _VS_ORACLE, "5.9")
+    pick = Pick(preset, _VS_ORACLE, "5.9")
     cfg = pick.any_config()
     n = max([_n_modes(r["config"] or cfg, r) for r in pick.runs.values()] or [_n_modes(cfg)])
     fig = Figure(figsize=(max(11.2, 4.0 * n), 8.4), dpi=110, layout="constrained")
@@ -161,8 +161,8 @@ def fig_5_9(preset: Source, out: str | os.PathLike, stat: str = "mean") -> str:
     b = np.atleast_1d(bottom.subplots(1, n, sharey=True))
     for m in range(n):
         success_over_training(b[m], pick.runs, mode=m, stat=stat, legend=m == 0)
-        _panel(b[m], chr(ord("c") + m), f"Success rate in {_mode_label(cfg, m)}")
-    return _save(fig, out, f"Figure 5.9: CoHAC vs perfect context detector: {_env_title(cfg, n)}", pick.missing)
+        _panel(b[m], chr(ord("c") + m), f"Success rate in {mode_label(cfg, m)}")
+    return _save(fig, out, f"Figure 5.9: CoHAC vs perfect context detector: {env_title(cfg, n)}", pick.missing)
 
 
 def fig_5_14(preset: Source, out: str | os.PathLike, stat: str = "mean") -> str:

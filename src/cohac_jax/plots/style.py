@@ -51,9 +51,9 @@ _PALETTE = {
 _SPARE = ["tab:gray", "tab:olive", "tab:cyan", "tab:pink", "tab:brown", "gold", "navy", "teal", "maroon", "black"]
 
 
-_TRUE_COLOR = "tab:blue"
-_PRED_COLOR = "tab:orange"
-_WRONG_COLOR = "tab:red"
+TRUE_COLOR = "tab:blue"
+PRED_COLOR = "tab:orange"
+WRONG_COLOR = "tab:red"
 
 
 def _color(label: str, i: int) -> str:
@@ -68,7 +68,7 @@ def _color(label: str, i: int) -> str:
 def _colors(labels: Sequence[str]) -> dict[str, str]:
     """Each label's colour in one figure: its own (`_color`), unless another label of the figure has it already,
     then the first spare colour unused there. A variant label (`cohac_foo`) shares its base's colour only when the
-    base is not drawn beside it (session 13: beyond's cohac, cohac_double_q and cohac_mid_level were all blue)."""
+    base is not drawn beside it (until 2026-12-17 beyond's cohac, cohac_double_q and cohac_mid_level were all blue)."""
     out: dict[str, str] = {}
     used: set[str] = set()
     for label in labels:  # own palette entries first: they keep their colour whatever the order
@@ -107,7 +107,7 @@ def _band(per_run: pd.DataFrame, stat: str) -> tuple[np.ndarray, np.ndarray, np.
     return mean, mean - half, mean + half
 
 
-def _plot_band(
+def plot_band(
     ax: Axes, x, center, lo, hi, label: str, color: str, clip: tuple[float, float] | None = None, **kw
 ) -> None:
     ax.plot(x, center, label=label, color=color, lw=kw.pop("lw", 1.6), **kw)
@@ -118,7 +118,7 @@ def _plot_band(
         ax.fill_between(np.asarray(x)[ok], lo[ok], hi[ok], color=color, alpha=0.2, linewidth=0)
 
 
-def _finish(ax: Axes, drawn: Sequence[str], legend: bool = True, loc: str = "best") -> None:
+def finish(ax: Axes, drawn: Sequence[str], legend: bool = True, loc: str = "best") -> None:
     ax.grid(alpha=0.3)
     if drawn and legend:
         ax.legend(loc=loc, fontsize="small", framealpha=0.8)

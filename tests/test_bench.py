@@ -123,7 +123,7 @@ def test_cli_bench_runs_every_workload_at_a_tiny_size(tmp_path, workload):
 
     from typer.testing import CliRunner
 
-    from cohac_jax.cli import app
+    from cohac_jax.cli.main import app
 
     out = tmp_path / "bench.json"
     args = ["bench", "--workload", workload, "--runs", "1", "--episodes", "1", "--max-actions", "5", "--no-progress"]

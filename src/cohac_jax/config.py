@@ -65,12 +65,18 @@ class EnvConfig(_Base):
     switch_every: int = 200  # training episodes between mode switches
     schedule: str = "cyclic"  # cyclic | random
     mode_table: dict[str, tuple] | None = None  # e.g. {"length": (0.5, 1.0)}; None: the named set `modes`
+    # how the ant is simulated (`envs/ant_reacher.py`): "thesis" (HAC's model: RK4, MuJoCo's default solver, every
+    # geom colliding) or "fast" (the same task, cheaper simulation settings; docs/results/ant_fidelity.md)
+    physics: str = "thesis"
 
     def __post_init__(self) -> None:
-        from cohac_jax.envs import ENV_NAMES, SCHEDULES
+        from cohac_jax.envs import ENV_NAMES, PHYSICS, SCHEDULES
         from cohac_jax.envs.mode_table import CUSTOM, NAMED, ModeTableError, resolve
 
         _choice(self, "name", ENV_NAMES)
+        _choice(self, "physics", tuple(dict.fromkeys(p for ps in PHYSICS.values() for p in ps)))
+        if self.physics not in PHYSICS[self.name]:
+            _fail("EnvConfig", "physics", self.physics, f"one of {list(PHYSICS[self.name])} for env '{self.name}'")
         if self.mode_table is None:
             if self.modes is None:
                 object.__setattr__(self, "modes", "torque_sign")

@@ -7,20 +7,26 @@ from cohac_jax.envs.modes import SCHEDULES, mode_at, mode_schedule
 from cohac_jax.envs.pendulum import Pendulum
 
 ENV_NAMES = ("pendulum", "ant_reacher")
+# how each env may be simulated (the first is the default): the ant's "fast" physics, `envs/ant_reacher.py`;
+# the pendulum is an exact ODE step with nothing to trade
+PHYSICS: dict[str, tuple[str, ...]] = {"pendulum": ("thesis",), "ant_reacher": ("thesis", "fast")}
 
 
-def make_env(name: str, max_actions: int | None = None) -> Env:
-    """An env by name; `max_actions` overrides the env's primitive-action budget per episode."""
+def make_env(name: str, max_actions: int | None = None, physics: str = "thesis") -> Env:
+    """An env by name; `max_actions` overrides the env's primitive-action budget per episode, `physics` picks how
+    it is simulated (`PHYSICS`)."""
     if name not in ENV_NAMES:
         raise ValueError(f"env: unknown name '{name}'; allowed: {list(ENV_NAMES)}")
     if max_actions is not None and (not isinstance(max_actions, int) or max_actions <= 0):
         raise ValueError(f"env: max_actions must be a positive int, got {max_actions!r}")
+    if physics not in PHYSICS[name]:
+        raise ValueError(f"env: physics '{physics}' is not one of {list(PHYSICS[name])} for env '{name}'")
     kw = {} if max_actions is None else {"max_actions": max_actions}
     if name == "pendulum":
         return Pendulum(**kw)
     from cohac_jax.envs.ant_reacher import AntReacher  # MJX import is slow: only when asked for
 
-    return AntReacher(**kw)
+    return AntReacher(physics=physics, **kw)
 
 
 def brax_env(*args, **kwargs):
@@ -38,6 +44,7 @@ __all__ = [
     "Pendulum",
     "SCHEDULES",
     "make_env",
+    "PHYSICS",
     "mode_at",
     "mode_params",
     "mode_schedule",

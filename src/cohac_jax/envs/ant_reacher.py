@@ -81,36 +81,107 @@ def _brax_ant_path() -> str:
     return str(path)
 
 
+@dataclass(frozen=True)
+class Physics:
+    """How the ant reacher is simulated. The task is the same under every setting: bodies, masses, joints, gear,
+    the arena's walls at +-12 (inner faces at +-11.75), goal spaces and the 0.3 s control period per action
+    (`timestep * frame_skip`)."""
+
+    integrator: str = "rk4"  # rk4 | euler (semi-implicit, joint damping explicit: MuJoCo's eulerdamp off)
+    timestep: float = 0.02
+    frame_skip: int = 15
+    iterations: int = 100  # Newton solver iterations (MuJoCo's default)
+    ls_iterations: int = 50
+    # solref time constant of contacts and joint limits; None: MuJoCo's default 0.02, which its `refsafe` raises to
+    # 2 x timestep (0.04 at the thesis's 0.02 s step): a smaller timestep keeps the thesis's contact softness only
+    # if this is set to 0.04
+    timeconst: float | None = None
+    colliders: str = "all"  # all: every ant geom touches floor and walls | ankles: the torso and 4 ankle capsules
+    walls: str = "boxes"  # boxes: HAC's four boxes | planes: planes at their inner faces (x, y = +-11.75)
+
+
+CONTROL_PERIOD = 0.3  # s per agent action
+ANKLE_GEOMS = ("left_ankle_geom", "right_ankle_geom", "third_ankle_geom", "fourth_ankle_geom")
+PHYSICS: dict[str, Physics] = {
+    "thesis": Physics(),
+    # chosen by measurement, docs/results/ant_fidelity.md (experiments/ant_fidelity.py)
+    "fast": Physics(
+        integrator="euler",
+        timestep=0.02,
+        frame_skip=15,
+        iterations=4,
+        ls_iterations=8,
+        timeconst=None,
+        colliders="ankles",
+        walls="planes",
+    ),
+}
+
+
 @functools.lru_cache(maxsize=8)
-def build_mj_model(timestep: float = 0.02, gear: float = 16.0) -> mujoco.MjModel:
-    """HAC's ant reacher as a MuJoCo C model (cached: treat the returned model as read-only)."""
+def build_mj_model(timestep: float = 0.02, gear: float = 16.0, physics: str = "thesis") -> mujoco.MjModel:
+    """HAC's ant reacher as a MuJoCo C model simulated as `PHYSICS[physics]` says, at `timestep` (cached: treat the
+    returned model as read-only)."""
+    p = PHYSICS[physics]
     spec = mujoco.MjSpec.from_file(_brax_ant_path())
     spec.option.timestep = timestep
-    spec.option.integrator = mujoco.mjtIntegrator.mjINT_RK4
-    spec.option.iterations = 100  # MuJoCo's default, as HAC; brax's copy sets 4
-    spec.option.ls_iterations = 50
+    spec.option.iterations = p.iterations  # thesis: MuJoCo's default, as HAC; brax's copy sets 4
+    spec.option.ls_iterations = p.ls_iterations
+    if p.integrator == "rk4":
+        spec.option.integrator = mujoco.mjtIntegrator.mjINT_RK4
+    else:
+        spec.option.integrator = mujoco.mjtIntegrator.mjINT_EULER
+        spec.option.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_EULERDAMP)
     for g in list(spec.geoms):
         if g.name.endswith("_foot_geom"):  # brax-only zero-mass colliders
             spec.delete(g)
+    # contype bit 1: touches the floor; bit 2: touches the walls. No ant geom has a conaffinity: no self-contact.
     for g in spec.geoms:
-        g.contype = 1
-        g.conaffinity = 1 if g.name == "floor" else 0
         g.margin = 0.01
+        if p.timeconst is not None:
+            g.solref = [p.timeconst, 1.0]
+        if g.name == "floor":
+            g.contype, g.conaffinity = 1, 1
+        else:
+            collides = p.colliders == "all" or g.name == "torso_geom" or g.name in ANKLE_GEOMS
+            g.contype, g.conaffinity = (1 if collides else 0), 0
+    if p.timeconst is not None:
+        for j in spec.joints:
+            j.solref_limit = [p.timeconst, 1.0]
     for a in spec.actuators:
         a.gear[0] = gear
         a.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
         a.ctrlrange = [-1.0, 1.0]
     for name, (pos, size) in WALLS.items():
-        body = spec.worldbody.add_body(name=name, pos=list(pos))
-        body.add_geom(
-            name=f"{name}_geom",
-            type=mujoco.mjtGeom.mjGEOM_BOX,
-            size=list(size),
-            contype=1,
-            conaffinity=1,
-            margin=0.01,
-            rgba=[0.4, 0.4, 0.4, 1.0],
-        )
+        if p.walls == "boxes":
+            body = spec.worldbody.add_body(name=name, pos=list(pos))
+            body.add_geom(
+                name=f"{name}_geom",
+                type=mujoco.mjtGeom.mjGEOM_BOX,
+                size=list(size),
+                contype=1,
+                conaffinity=1,
+                margin=0.01,
+                rgba=[0.4, 0.4, 0.4, 1.0],
+            )
+        else:  # a plane at the box's inner face, its normal into the arena (planes of the world never collide)
+            axis = 0 if size[0] < size[1] else 1  # the wall's thin side
+            normal = [0.0, 0.0, 0.0]
+            normal[axis] = -float(np.sign(pos[axis]))
+            face = list(pos)
+            face[axis] = pos[axis] + normal[axis] * size[axis]
+            face[2] = 0.0
+            spec.worldbody.add_geom(
+                name=f"{name}_geom",
+                type=mujoco.mjtGeom.mjGEOM_PLANE,
+                size=[WALL_POS, WALL_HALF_HEIGHT, 0.05],
+                pos=face,
+                zaxis=normal,
+                contype=1,
+                conaffinity=1,
+                margin=0.01,
+                rgba=[0.4, 0.4, 0.4, 1.0],
+            )
     model = spec.compile()
     if (model.nq, model.nv, model.nu) != (N_QPOS, N_QVEL, N_ACT):
         raise RuntimeError(f"ant_reacher: unexpected model sizes nq={model.nq} nv={model.nv} nu={model.nu}")
@@ -118,10 +189,10 @@ def build_mj_model(timestep: float = 0.02, gear: float = 16.0) -> mujoco.MjModel
 
 
 @functools.lru_cache(maxsize=8)
-def build_mjx_model(timestep: float = 0.02, gear: float = 16.0) -> mjx.Model:
+def build_mjx_model(timestep: float = 0.02, gear: float = 16.0, physics: str = "thesis") -> mjx.Model:
     """The MJX copy of `build_mj_model`, built once per setting on first use (not at import)."""
     with top_level():
-        return mjx.put_model(build_mj_model(timestep, gear), impl="jax")
+        return mjx.put_model(build_mj_model(timestep, gear, physics), impl="jax")
 
 
 def top_level():
@@ -163,14 +234,16 @@ MODEL_PARAMS = ("mass_scale", "friction", "gravity")  # the parameters that edit
 
 
 @functools.lru_cache(maxsize=32)
-def mode_model_leaves(timestep: float, gear: float, table: ModeTable) -> tuple[tuple[int, ...], tuple[np.ndarray, ...]]:
+def mode_model_leaves(
+    timestep: float, gear: float, table: ModeTable, physics: str = "thesis"
+) -> tuple[tuple[int, ...], tuple[np.ndarray, ...]]:
     """(leaf positions, leaves stacked over modes) of the mjx.Model leaves that some mode of `table` changes;
     empty for a table that keeps the model's physics in every mode (every named set: programs unchanged)."""
     defaults = tuple(PARAMS["ant_reacher"][k].default for k in MODEL_PARAMS)
     per_mode = list(zip(*(table.column(k) for k in MODEL_PARAMS), strict=True))
     if all(v == defaults for v in per_mode):
         return (), ()
-    base_leaves, treedef = jax.tree_util.tree_flatten(build_mjx_model(timestep, gear))
+    base_leaves, treedef = jax.tree_util.tree_flatten(build_mjx_model(timestep, gear, physics))
     base_leaves = [np.asarray(x) for x in base_leaves]
     stacked = []
     for values in per_mode:
@@ -178,7 +251,7 @@ def mode_model_leaves(timestep: float, gear: float, table: ModeTable) -> tuple[t
             stacked.append(base_leaves)
             continue
         with top_level():  # may run inside a trace: concrete arrays, not tracers
-            model = mjx.put_model(edit_model(build_mj_model(timestep, gear), *values), impl="jax")
+            model = mjx.put_model(edit_model(build_mj_model(timestep, gear, physics), *values), impl="jax")
         leaves, td = jax.tree_util.tree_flatten(model)
         if td != treedef:  # a static (non-array) field changed: one program cannot swap it
             raise RuntimeError(f"ant_reacher: mode {values} of {MODEL_PARAMS} changes a static MJX field")
@@ -190,9 +263,10 @@ def mode_model_leaves(timestep: float, gear: float, table: ModeTable) -> tuple[t
 @dataclass(frozen=True)
 class AntReacher(Env):
     max_actions: int = 1000  # thesis; original HAC used 500
-    frame_skip: int = 15
-    timestep: float = 0.02
+    frame_skip: int | None = None  # mjx.step calls per action; None: the physics' own (thesis 15)
+    timestep: float | None = None  # None: the physics' own (thesis 0.02 s)
     gear: float = 16.0
+    physics: str = "thesis"  # a key of `PHYSICS`
     name: str = "ant_reacher"
     action_space: Box = Box((-1.0,) * N_ACT, (1.0,) * N_ACT)
     subgoal_space: Box = Box((-11.75, -11.75, 0.0, -3.0, -3.0), (11.75, 11.75, 1.0, 3.0, 3.0))
@@ -200,14 +274,24 @@ class AntReacher(Env):
     end_goal_thresholds: tuple[float, ...] = (0.5, 0.5, 0.2)
     subgoal_thresholds: tuple[float, ...] = (0.5, 0.5, 0.2, 0.5, 0.5)
 
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.physics not in PHYSICS:
+            raise ValueError(f"ant_reacher: physics '{self.physics}' is not one of {list(PHYSICS)}")
+        p = PHYSICS[self.physics]
+        if self.frame_skip is None:
+            object.__setattr__(self, "frame_skip", p.frame_skip)
+        if self.timestep is None:
+            object.__setattr__(self, "timestep", p.timestep)
+
     # --- model ----------------------------------------------------------------------------
     @property
     def mj_model(self) -> mujoco.MjModel:
-        return build_mj_model(self.timestep, self.gear)
+        return build_mj_model(self.timestep, self.gear, self.physics)
 
     @property
     def mjx_model(self) -> mjx.Model:
-        return build_mjx_model(self.timestep, self.gear)
+        return build_mjx_model(self.timestep, self.gear, self.physics)
 
     @property
     def obs_dim(self) -> int:
@@ -217,7 +301,7 @@ class AntReacher(Env):
     def build_mode_table(self, table: ModeTable) -> AntParams:
         sign = np.asarray(table.column("torque_sign"), np.float32)[:, None]
         leg_sign = np.asarray(table.column("leg_sign"), np.float32)[:, actuator_legs(self.mj_model)]
-        index, fields = mode_model_leaves(self.timestep, self.gear, table)
+        index, fields = mode_model_leaves(self.timestep, self.gear, table, self.physics)
         return AntParams(
             action_sign=jnp.asarray(sign * leg_sign, jnp.float32),
             model_fields=tuple(jnp.asarray(f) for f in fields),

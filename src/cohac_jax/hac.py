@@ -236,7 +236,7 @@ def evaluate(hac: Hac, agent: AgentState, key: Array, n_episodes: int, mode_set:
 
 def setup(config: TrainConfig) -> Hac:
     """Validated config -> static structure (no compile happens here)."""
-    env = make_env(config.env.name, config.env.max_actions)
+    env = make_env(config.env.name, config.env.max_actions, config.env.physics)
     return build(env, config.hac)
 
 

@@ -172,7 +172,7 @@ def build_agent(cfg: ExperimentConfig) -> Agent:
     """The static agent (the compiled programs' key): built from `cfg.static_config()`, so the traced
     hyper-parameters never reach it and changing them never recompiles."""
     s = cfg.static_config()
-    env = make_env(s.env.name, s.env.max_actions)
+    env = make_env(s.env.name, s.env.max_actions, s.env.physics)
     return make_agent(s.agent, env, s.hac, s.detector, s.env.n_modes, s.moduled_level)
 
 

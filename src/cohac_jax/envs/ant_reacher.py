@@ -20,8 +20,20 @@ code aligns it with the capsule axis, so the 4-edge friction pyramid is rotated 
 give slightly different friction forces (`tests/test_ant.py` measures the resulting gap; an elliptic
 cone removes it but makes MJX about 4x slower and compile about 5x longer on a CPU).
 
-Task. obs = qpos (15) ++ qvel (14). One action = `frame_skip` (15) `mjx.step` calls (0.3 s). End goal =
-torso (x, y, z); subgoal = [x, y, min(z, 1), clip(vx, +-3), clip(vy, +-3)]. Test end goals are drawn
+Physics (`PHYSICS`, `EnvConfig.physics`). "thesis" is the model above. "fast" keeps the task (bodies, masses,
+joints, gear, the walls' inner faces, goal spaces, 0.3 s per action) and simulates it more cheaply, each setting
+chosen by measurement (experiments/ant_fidelity.py, docs/results/ant_fidelity.md):
+  - semi-implicit Euler (eulerdamp off) at 0.015 s x 20 substeps, the contact / joint-limit solref time constant
+    set to 0.04 s: the thesis's effective softness (MuJoCo's refsafe raises its default 0.02 to 2 x 0.02 s); at the
+    thesis's 0.02 s Euler moves the torso ~18% off the RK4 model per action and its trot reaches 8-10 points
+    fewer goals, at 0.01 s with the default solref the contacts get stiffer than the thesis's;
+  - Newton 3 iterations, line search 4 (1 iteration: ~39% off per action; 3 is within 1 point of converged);
+  - only the torso and the 4 ankle capsules touch the floor and the walls (with RK4 this alone changes nothing
+    measurable: 0.0% per action), the walls are planes at the boxes' inner faces, and MJX keeps the 8 deepest
+    contacts (`max_contact_points`; at most 4 are ever active on thesis trajectories).
+
+Task. obs = qpos (15) ++ qvel (14). One action = `frame_skip` (thesis 15, fast 20) `mjx.step` calls (0.3 s).
+End goal = torso (x, y, z); subgoal = [x, y, min(z, 1), clip(vx, +-3), clip(vy, +-3)]. Test end goals are drawn
 from the training goal space, as in HAC's ant reacher (its `goal_space_test` equals `goal_space_train`).
 Modes (a `ModeTable`): `torque_sign` and `leg_sign` multiply the action by a per-motor sign; with symmetric
 ctrlrange this is the same as negating the actuator gear, and it keeps the mjx.Model untouched. `mass_scale`,
@@ -98,6 +110,9 @@ class Physics:
     timeconst: float | None = None
     colliders: str = "all"  # all: every ant geom touches floor and walls | ankles: the torso and 4 ankle capsules
     walls: str = "boxes"  # boxes: HAC's four boxes | planes: planes at their inner faces (x, y = +-11.75)
+    # MJX only (MuJoCo's C engine ignores it): keep the k deepest of the candidate contacts (MJX otherwise solves for
+    # every candidate pair's contacts, touching or not: 45 with ankles + planes); None: all
+    max_contact_points: int | None = None
 
 
 CONTROL_PERIOD = 0.3  # s per agent action
@@ -107,13 +122,14 @@ PHYSICS: dict[str, Physics] = {
     # chosen by measurement, docs/results/ant_fidelity.md (experiments/ant_fidelity.py)
     "fast": Physics(
         integrator="euler",
-        timestep=0.02,
-        frame_skip=15,
-        iterations=4,
-        ls_iterations=8,
-        timeconst=None,
+        timestep=0.015,
+        frame_skip=20,
+        iterations=3,
+        ls_iterations=4,
+        timeconst=0.04,
         colliders="ankles",
         walls="planes",
+        max_contact_points=8,
     ),
 }
 
@@ -182,6 +198,12 @@ def build_mj_model(timestep: float = 0.02, gear: float = 16.0, physics: str = "t
                 margin=0.01,
                 rgba=[0.4, 0.4, 0.4, 1.0],
             )
+    if p.max_contact_points is not None:
+        # MJX reads a numeric at `numeric_data[id]`, not at its address (mujoco-mjx 4.2.0): brax's custom numerics
+        # (parameters of brax's own pipelines, unused here) must go for ours to be read
+        for n in list(spec.numerics):
+            spec.delete(n)
+        spec.add_numeric(name="max_contact_points", data=[float(p.max_contact_points)])
     model = spec.compile()
     if (model.nq, model.nv, model.nu) != (N_QPOS, N_QVEL, N_ACT):
         raise RuntimeError(f"ant_reacher: unexpected model sizes nq={model.nq} nv={model.nv} nu={model.nu}")

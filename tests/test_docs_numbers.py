@@ -84,8 +84,10 @@ def _cases(kind: str) -> list:
     for path in ("README.md", "docs/RESULTS.md"):
         for k, opts, rows in marked_tables(path):
             if k == kind:
-                out += [pytest.param(path, opts, row, id=f"{path}:{row.get('record') or row[next(iter(row))][:40]}")
-                        for row in rows]
+                out += [
+                    pytest.param(path, opts, row, id=f"{path}:{row.get('record') or row[next(iter(row))][:40]}")
+                    for row in rows
+                ]
     return out
 
 

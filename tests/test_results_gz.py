@@ -15,13 +15,40 @@ from cohac_jax import results as R
 def _write_dir(path: str) -> None:
     store = R.ResultsStore(path)
     rng = np.random.default_rng(0)
-    store.add("tests", pd.DataFrame({"chunk": 0, "seed": [0, 1], "run": [0, 1], "phase": 0, "after_episodes": 10,
-                                     "mode": 0, "success": [0.25, 0.5], "mean_length": [100.0, 90.0]}))
-    store.add("train", pd.DataFrame({"chunk": 0, "seed": np.repeat([0, 1], 5), "run": np.repeat([0, 1], 5),
-                                     "episode": np.tile(np.arange(5), 2), "length": rng.integers(1, 200, 10),
-                                     "success": rng.random(10)}))
-    store.add("windows", pd.DataFrame({"chunk": 0, "seed": [0, 0], "run": [0, 0], "episode": [0, 1],
-                                       "true_mode": [0, 1], "active": [0, 1]}))
+    store.add(
+        "tests",
+        pd.DataFrame(
+            {
+                "chunk": 0,
+                "seed": [0, 1],
+                "run": [0, 1],
+                "phase": 0,
+                "after_episodes": 10,
+                "mode": 0,
+                "success": [0.25, 0.5],
+                "mean_length": [100.0, 90.0],
+            }
+        ),
+    )
+    store.add(
+        "train",
+        pd.DataFrame(
+            {
+                "chunk": 0,
+                "seed": np.repeat([0, 1], 5),
+                "run": np.repeat([0, 1], 5),
+                "episode": np.tile(np.arange(5), 2),
+                "length": rng.integers(1, 200, 10),
+                "success": rng.random(10),
+            }
+        ),
+    )
+    store.add(
+        "windows",
+        pd.DataFrame(
+            {"chunk": 0, "seed": [0, 0], "run": [0, 0], "episode": [0, 1], "true_mode": [0, 1], "active": [0, 1]}
+        ),
+    )
     store.flush()
     with open(os.path.join(path, "config.json"), "w") as f:
         json.dump({"agent": "cohac"}, f)

@@ -40,7 +40,7 @@ def marked_tables(path: str) -> list[tuple[str, dict[str, str], list[dict[str, s
             table.append([c.strip() for c in lines[j].strip().strip("|").split("|")])
             j += 1
         header, rows = table[0], table[2:]
-        out.append((m.group(1), opts, [dict(zip(header, r)) for r in rows]))
+        out.append((m.group(1), opts, [dict(zip(header, r, strict=False)) for r in rows]))
     return out
 
 
@@ -70,7 +70,7 @@ def check_success(s: dict, mean: str, half: str, where: str) -> None:
 def check_per_mode(s: dict, printed: str, where: str) -> None:
     cells = [c.strip() for c in printed.split("/")]
     per_mode = [v["mean"] for _, v in sorted(s["final_success_per_mode"].items(), key=lambda kv: int(kv[0]))]
-    got = [f"{v:.{decimals(c)}f}" for v, c in zip(per_mode, cells)]
+    got = [f"{v:.{decimals(c)}f}" for v, c in zip(per_mode, cells, strict=False)]
     assert len(cells) == len(per_mode) and got == cells, f"{where}: per mode {got}, printed {cells}"
 
 

@@ -147,3 +147,28 @@ def test_the_forgetting_measure_sees_a_jump_at_the_mode_changes_and_none_without
     forgets = flat.assign(length=np.where(ep % every < 10, 300.0, 50.0))  # longer right after each change
     np.testing.assert_allclose(claims.switch_jumps(flat, every), 0.0)
     np.testing.assert_allclose(claims.switch_jumps(forgets, every), (10 * 300 + 10 * 50) / 20 - 50)
+
+
+def test_large_collected_tables_are_gzipped_and_adopted_from_there(tmp_path, monkeypatch):
+    pdir = tmp_path / "presets"
+    pdir.mkdir()
+    (pdir / "fig5_5.toml").write_text(TINY.format(figure="5.5", modules=2))
+    monkeypatch.setenv("COHAC_PRESETS", str(pdir))
+    monkeypatch.setattr(cpu_sweep, "GZIP_ABOVE", 0)  # every table counts as large
+    out, res_dir = tmp_path / "grid", tmp_path / "results"
+    args = ["sweep", "--cpu", "--out", str(out), "--collect", str(res_dir)]
+    runner = CliRunner()
+    assert runner.invoke(app, args).exit_code == 0
+    (job,) = cpu_sweep.make_jobs()
+    got = res_dir / "fig5_5" / "hac"
+    for t in ("tests", "train"):
+        assert (got / f"{t}.csv.gz").exists() and not (got / f"{t}.csv").exists()
+        pd.testing.assert_frame_equal(
+            pd.read_csv(got / f"{t}.csv.gz"), pd.read_csv(out / "agents" / job.dirname / f"{t}.csv")
+        )
+    first = (got / "train.csv.gz").read_bytes()
+    # a new machine adopts the job from the gzipped tables; collecting again keeps one form, the same bytes
+    shutil.rmtree(out)
+    res = runner.invoke(app, args)
+    assert res.exit_code == 0 and "adopted 1 jobs" in res.output, res.output
+    assert (got / "train.csv.gz").read_bytes() == first and not (got / "train.csv").exists()

@@ -147,7 +147,7 @@ class HacConfig(_Base):
     buffer_episodes: int = 200  # ring capacity per level = this many episodes' worth of its max transitions
     pretrain_episodes: int = 0  # episodes without updates at the start (ant: 25)
     # matmul precision of the networks (acting and updates): float32 | tf32 | bfloat16; None: the backend's
-    # measured default (`hac.MATMUL_DEFAULTS`, docs/performance.md)
+    # measured default (`hac.structure.MATMUL_DEFAULTS`, docs/performance.md)
     matmul_precision: str | None = None
     steps_per_iteration: int = 1  # primitive steps per iteration of the episode's loop (amortises its predicate)
 

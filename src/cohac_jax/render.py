@@ -3,7 +3,7 @@
 Stages, top to bottom:
   `load_run`   a results directory (a preset's or one agent's) -> config, static agent and one run's state,
                restored from the newest checkpoint with the same code that resumes a run.
-  `rollout`    one greedy test episode of that run on the host, one jitted `hac.step` per primitive action,
+  `rollout`    one greedy test episode of that run on the host, one jitted `hac.acting.step` per primitive action,
                with the detector scoring (never learning) as in a test phase: per step the observation,
                every level's current goal, the true mode and the module the moduled level acted with.
   `draw_pendulum`  a recorded pendulum episode -> matplotlib frames (pole, goal region, ghost subgoals).
@@ -165,7 +165,7 @@ def _advance(agent: Agent, acting, env_params, modules, context, core: hac_actin
 
 
 def rollout(run: LoadedRun, seed: int | None = None, mode: int = 0, episode: int = 0) -> EpisodeTrace:
-    """One greedy test episode of one run in `mode`, on the host: the real `hac.step` (jitted once, called
+    """One greedy test episode of one run in `mode`, on the host: the real `hac.acting.step` (jitted once, called
     per primitive action) and, for a detector, its `observe`/`active` exactly as `hac.acting.collect`'s test loop
     (it scores and switches, never learns), starting from the detector state that training left."""
     cfg, agent = run.config, run.agent

@@ -302,7 +302,7 @@ def bench_update_roofline(name: str = "reference-pendulum", n: int = 200) -> dic
         return min(ts) / n
 
     def loop(ac, ring, hp, key):
-        # the scan carries the raveled form, as `hac.learn` does
+        # the scan carries the raveled form, as `hac.learning.learn` does
         def body(a, k):
             return nets.update_flat(a, replay.sample(ring, k, B, 0), hp)[0], None
 

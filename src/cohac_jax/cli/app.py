@@ -97,7 +97,7 @@ def train_preset(
     )
     results = {}
     for label, cfg in runs:
-        # brax_sac / brax_ppo run Brax's own training loops (brax_baselines); every other agent, the protocol's
+        # brax_sac / brax_ppo run Brax's own training loops (experiment.brax_agents); every other agent, the protocol's
         run_fn = loop.run if isinstance(cfg, ExperimentConfig) else _brax_run()
         try:
             results[label] = run_fn(

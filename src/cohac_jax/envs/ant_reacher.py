@@ -221,7 +221,7 @@ def top_level():
     """Evaluate as at the top level, whatever trace the first use of a cached model happens in: eagerly (the
     cache must hold concrete arrays, not tracers) and with no context mesh. Arrays made eagerly inside a
     `pmap` (a shard_map since JAX 0.8) carry that pmap's mesh in their aval, and a later pmap under another
-    axis name (Brax's training loop, 'i', after its `pmap(env.reset)`) then refuses them (issue 18)."""
+    axis name (Brax's training loop, 'i', after its `pmap(env.reset)`) then refuses them."""
     stack = contextlib.ExitStack()
     stack.enter_context(jax.ensure_compile_time_eval())
     stack.enter_context(jax.sharding.use_abstract_mesh(jax.sharding.AbstractMesh((), ())))

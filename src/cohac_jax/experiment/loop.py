@@ -137,7 +137,7 @@ def run(
                 bar.update(c.start + c.n, P.status_parts(**shown))
             else:
                 store.add("tests", with_setting(test_rows(m, seeds, c.n, c.start, k), cfg))
-                compiled = "test" not in shown  # this session's first test phase paid its compile
+                compiled = "test" not in shown  # this process's first test phase paid its compile
                 shown["test"] = P.test_success(m)
                 bar.update(c.start, P.status_parts(**shown), force=True, compiled=compiled)
             store.flush()
@@ -161,7 +161,7 @@ def run(
 
 
 def finish(cfg, store, summary: dict, out: str | None, state: Any, t0: float, devices: int) -> dict[str, Any]:
-    """A run's facts added to its summary, summary.json written, and `run`'s return value (also brax_baselines')."""
+    """A run's facts added to its summary, summary.json written, and `run`'s return value (also experiment.brax_agents')."""
     from cohac_jax.results import atomic_write_json
 
     summary.update(

@@ -19,6 +19,7 @@ jobs' tables copied to `<collect>/<preset>/<label>/` and the finished presets' f
 
 from __future__ import annotations
 
+import gzip
 import json
 import os
 import re
@@ -38,6 +39,9 @@ from cohac_jax.experiment.programs import plan
 SUFFIX = "-cpu"
 TIMING = "chunks.jsonl"  # one line per finished chunk: {"chunk", "kind", "start", "n", "wall_s", "cpu_s", "t"}
 COPIED = ("tests.csv", "train.csv", "windows.csv", "summary.json", "config.json", TIMING)
+# a collected table over this size is stored gzipped (`results.load` reads either form), so the committed tree
+# stays small enough to travel to a device beside the wheels; a job's collected folder holds one form of each
+GZIP_ABOVE = 100_000
 UNTIMED = "done (untimed here)"  # a job adopted from collected tables that came without their timing
 
 
@@ -223,6 +227,13 @@ def _copy_atomic(src: str, dst: str) -> None:
     os.replace(tmp, dst)
 
 
+def _gzip_atomic(src: str, dst: str) -> None:
+    tmp = dst + ".tmp"
+    with open(src, "rb") as fi, open(tmp, "wb") as raw, gzip.GzipFile(fileobj=raw, mode="wb", mtime=0) as fo:
+        shutil.copyfileobj(fi, fo)  # mtime 0 (gzip -n): the same table gives the same bytes
+    os.replace(tmp, dst)
+
+
 def _link_atomic(target: str, dst: str) -> None:
     tmp = dst + ".tmp"
     if os.path.lexists(tmp):
@@ -237,8 +248,8 @@ def collect(jobs: list[Job], out: str, dest: str, figures: str | None = None) ->
     finished.
 
     A job that several presets share is copied once, into its first use's folder; the other uses get relative
-    symlinks to those files: the committed tree stays small enough to travel to a device with the wheels (issue
-    16: a shared cohac's tables were copied five times, 24 of the tree's 29 MB)."""
+    symlinks to those files: the committed tree stays small enough to travel to a device with the wheels (a shared
+    cohac's tables copied five times were 24 of the tree's 29 MB)."""
     from cohac_jax import plots
 
     done = [j for j in jobs if finished(os.path.join(out, "agents", j.dirname))]
@@ -250,12 +261,19 @@ def collect(jobs: list[Job], out: str, dest: str, figures: str | None = None) ->
             for f in COPIED:
                 src = os.path.join(out, "agents", j.dirname, f)
                 if not os.path.exists(src):
-                    continue
-                dst = os.path.join(pdir, label, f)
+                    src += ".gz"  # a job adopted from gzipped collected tables
+                    if not f.endswith(".csv") or not os.path.exists(src):
+                        continue
+                packed = f.endswith(".csv") and (src.endswith(".gz") or os.path.getsize(src) > GZIP_ABOVE)
+                name_f = f + ".gz" if packed else f
+                dst = os.path.join(pdir, label, name_f)
+                stale = os.path.join(pdir, label, f if packed else f + ".gz")
+                if os.path.lexists(stale):
+                    os.remove(stale)
                 if first is None:
-                    _copy_atomic(src, dst)
+                    _gzip_atomic(src, dst) if packed and not src.endswith(".gz") else _copy_atomic(src, dst)
                 else:
-                    _link_atomic(os.path.relpath(os.path.join(first, f), os.path.dirname(dst)), dst)
+                    _link_atomic(os.path.relpath(os.path.join(first, name_f), os.path.dirname(dst)), dst)
             first = first or os.path.join(pdir, label)
             _copy_atomic(os.path.join(out, name, "preset.json"), os.path.join(pdir, "preset.json"))
     done_uses = {u for j in done for u in j.uses}
@@ -290,8 +308,9 @@ def adopt_collected(jobs: list[Job], out: str, dest: str) -> list[str]:
         os.makedirs(run_dir, exist_ok=True)
         # summary.json last: it is what marks the job finished, so an interrupted copy is not taken for done
         for f in sorted(COPIED, key=lambda f: f == "summary.json"):
-            if os.path.exists(os.path.join(src, f)):
-                _copy_atomic(os.path.join(src, f), os.path.join(run_dir, f))
+            for g in (f, f + ".gz") if f.endswith(".csv") else (f,):
+                if os.path.exists(os.path.join(src, g)):
+                    _copy_atomic(os.path.join(src, g), os.path.join(run_dir, g))
         link_uses(j, out)
         adopted.append(j.dirname)
     return adopted

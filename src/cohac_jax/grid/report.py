@@ -43,7 +43,7 @@ def rows_of(d: dict, label: str) -> list[dict]:
 def _episodes_done(train, tests) -> int:
     if len(train):
         return int(train["episode"].max()) + 1
-    # the Brax agents (brax_baselines) keep no train.csv: their last test phase's protocol point
+    # the Brax agents (experiment.brax_agents) keep no train.csv: their last test phase's protocol point
     return int(tests["after_episodes"].max()) if len(tests) and "env_steps" in tests else 0
 
 

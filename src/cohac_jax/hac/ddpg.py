@@ -137,14 +137,14 @@ class LevelNets:
 
     # --- one minibatch update: critic, then actor (as in HAC) --------------------------------
     def update(self, ac: ActorCritic, batch: Transition, hp: DdpgHyper) -> tuple[ActorCritic, dict]:
-        """One update on the params trees, per-leaf Adam: what `hac.learn` runs for two critics and target
+        """One update on the params trees, per-leaf Adam: what `hac.learning.learn` runs for two critics and target
         networks (`flat_updates`); `update_flat` is the same step on raveled vectors."""
         same = lambda t: t
         return self._update(ac, batch, hp, same, same, same)
 
     @property
     def flat_updates(self) -> bool:
-        """Whether `hac.learn` carries the raveled form. Not with two critics nor target networks: there the raveled
+        """Whether `hac.learning.learn` carries the raveled form. Not with two critics nor target networks: there the raveled
         form rounds the output biases' gradient sums and the soft updates differently in a few last bits
         (`tests/test_learn_identical.py`), and results must not change."""
         return not self.target_networks and self.n_critics == 1

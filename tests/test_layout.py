@@ -7,7 +7,7 @@ under `if TYPE_CHECKING:` never run and are left out. Importing `cohac_jax.P.B` 
 edge is left out too (it is what makes a package's `__init__` and its modules import each other harmlessly).
 
 Checks:
-- no cycle among module-level imports; the cycles that need function-level imports are the known ones, no others;
+- no cycle among module-level imports, nor through function-level ones;
 - at most 16 modules at the package's top level (plus subpackages);
 - no module re-exports: every `from cohac_jax.M import N` names the module that defines N (a `def`, `class` or
   assignment at M's top level) or a module N of package M; no `import X as X` form; every name a module imports
@@ -25,9 +25,8 @@ from pathlib import Path
 import cohac_jax
 
 ROOT = Path(cohac_jax.__file__).parent
-# cycles through function-level imports that remain: envs/__init__'s `brax_env` imports envs.brax_env on first use,
-# which imports `make_env` from the package (both lazy: brax loads only when asked for)
-KNOWN_FUNCTION_LEVEL_CYCLES = {frozenset({"cohac_jax.envs", "cohac_jax.envs.brax_env"})}
+# cycles through function-level imports: none may remain
+KNOWN_FUNCTION_LEVEL_CYCLES: set[frozenset[str]] = set()
 
 
 def _modules() -> dict[str, Path]:

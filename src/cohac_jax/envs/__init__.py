@@ -1,4 +1,5 @@
-"""Environments with hidden modes: the pure-JAX pendulum and the MJX Ant Reacher."""
+"""Environments with hidden modes: the pure-JAX pendulum and the MJX Ant Reacher (`envs.brax_env`: either as a Brax
+env; it imports brax, so it is not imported here)."""
 
 from __future__ import annotations
 
@@ -29,15 +30,7 @@ def make_env(name: str, max_actions: int | None = None, physics: str = "thesis")
     return AntReacher(physics=physics, **kw)
 
 
-def brax_env(*args, **kwargs):
-    """Our env as a `brax.envs.base.Env` (`envs.brax_env.brax_env`; brax is imported on first use)."""
-    from cohac_jax.envs.brax_env import brax_env as make
-
-    return make(*args, **kwargs)
-
-
 __all__ = [
-    "brax_env",
     "Box",
     "Env",
     "ENV_NAMES",

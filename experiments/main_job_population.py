@@ -12,7 +12,6 @@ seeds that pass (>= 0.8 in every mode). On a GPU `--matmul float32` keeps the CP
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import time
 
@@ -63,8 +62,9 @@ def main() -> None:
     for tag, base in groups.items():
         t = time.time()
         names = list(CANDIDATES)
-        res = cohac_jax.train(base, out=os.path.join(a.out, tag or "plain"), progress=False,
-                              population=[CANDIDATES[n] for n in names])
+        res = cohac_jax.train(
+            base, out=os.path.join(a.out, tag or "plain"), progress=False, population=[CANDIDATES[n] for n in names]
+        )
         for n, part in zip(names, res.settings(), strict=True):
             record["candidates"][f"{tag}_{n}" if tag else n] = per_seed(part.tests)
         record[f"wall_s_{tag or 'plain'}"] = round(time.time() - t, 1)

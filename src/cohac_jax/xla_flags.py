@@ -1,10 +1,11 @@
 """XLA flags the package sets before JAX starts a backend: GPU runs reproducible from process to process.
 
-Measured (NVIDIA H200, 2026-12-16, `experiments/gpu_determinism.py`, `docs/results/gpu_h200_2026-12-16/determinism_ant_step/`): two fresh
-processes training the same fig5_3 cohac run side by side differed from the first training episode on (a critic
-loss 0.617788 vs 0.61779195) under XLA's default GPU kernels, and matched byte for byte in every table with
-`--xla_gpu_deterministic_ops=true`, at no measured cost (123 s vs 135 s for the two processes' compile and 100
-episodes). The flag only affects GPU kernels; CPU runs are deterministic either way.
+Measured (NVIDIA H200, 2026-12-16, `experiments/gpu_determinism.py`,
+`docs/results/gpu_h200_2026-12-16/determinism_ant_step/`): two fresh processes training the same fig5_3 cohac run
+side by side differed from the first training episode on (a critic loss 0.617788 vs 0.61779195) under XLA's
+default GPU kernels, and matched byte for byte in every table with `--xla_gpu_deterministic_ops=true`, at no
+measured cost (123 s vs 135 s for the two processes' compile and 100 episodes).
+The flag only affects GPU kernels; CPU runs are deterministic either way.
 
 A user who wants XLA's default kernels says so in XLA_FLAGS (`--xla_gpu_deterministic_ops=false`): a flag already
 named there is left alone. XLA reads XLA_FLAGS once, when the first backend starts, so this must run before any

@@ -161,7 +161,8 @@ def run(
 
 
 def finish(cfg, store, summary: dict, out: str | None, state: Any, t0: float, devices: int) -> dict[str, Any]:
-    """A run's facts added to its summary, summary.json written, and `run`'s return value (also experiment.brax_agents')."""
+    """A run's facts added to its summary, summary.json written, and `run`'s return value (also the Brax agents',
+    experiment.brax_agents)."""
     from cohac_jax.results import atomic_write_json
 
     summary.update(

@@ -144,8 +144,8 @@ class LevelNets:
 
     @property
     def flat_updates(self) -> bool:
-        """Whether `hac.learning.learn` carries the raveled form. Not with two critics nor target networks: there the raveled
-        form rounds the output biases' gradient sums and the soft updates differently in a few last bits
+        """Whether `hac.learning.learn` carries the raveled form. Not with two critics nor target networks: there the
+        raveled form rounds the output biases' gradient sums and the soft updates differently in a few last bits
         (`tests/test_learn_identical.py`), and results must not change."""
         return not self.target_networks and self.n_critics == 1
 

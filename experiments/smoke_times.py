@@ -1,4 +1,5 @@
-"""Time every `-smoke` preset as a user trains it: `cohac train --preset NAME-smoke` from a cold compile cache.
+"""Time every `-smoke` (and `-tiny`) preset as a user trains it, `cohac train --preset NAME`, from a cold compile
+cache.
 
     python experiments/smoke_times.py --json docs/results/smoke_presets.json [--limit-s 360] [--only fig5_3-smoke,...]
 
@@ -37,7 +38,8 @@ def _load() -> float:
 
 def smoke_names() -> list[str]:
     out = subprocess.run([sys.executable, "-m", "cohac_jax.cli", "presets"], capture_output=True, text=True, check=True)
-    return [ln.split()[0] for ln in out.stdout.splitlines() if ln.split() and ln.split()[0].endswith("-smoke")]
+    names = [ln.split()[0] for ln in out.stdout.splitlines() if ln.split()]
+    return [n for n in names if n.endswith(("-smoke", "-tiny"))]
 
 
 def time_preset(name: str, limit_s: float) -> dict:

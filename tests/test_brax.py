@@ -1,6 +1,6 @@
 """Our envs under Brax's interface and wrappers; Brax's own SAC and PPO under our protocol.
 
-Brax compiles its training loops slowly on a CPU: one module-level run of the `baselines-smoke` preset's two
+Brax compiles its training loops slowly on a CPU: one module-level run of the `baselines-tiny` preset's two
 pendulum Brax agents (through the command line, as a user runs them) feeds every test of the runs."""
 
 import json
@@ -138,10 +138,10 @@ def test_preset_brax_section_is_validated_and_overrides_reach_only_brax_agents(t
 # Brax's agents end to end (one module-level run through the command line)
 @pytest.fixture(scope="module")
 def smoke(tmp_path_factory):
-    out = str(tmp_path_factory.mktemp("baselines") / "baselines-smoke")
+    out = str(tmp_path_factory.mktemp("baselines") / "baselines-tiny")
     res = runner.invoke(
         app,
-        ["train", "--preset", "baselines-smoke", "--out", out, "--no-progress"]
+        ["train", "--preset", "baselines-tiny", "--out", out, "--no-progress"]
         + ["--agent", "brax_sac_pendulum", "--agent", "brax_ppo_pendulum"],
     )
     assert res.exit_code == 0, res.output
@@ -162,7 +162,7 @@ def test_brax_agent_writes_the_protocols_tests_table(smoke, label):
     d = os.path.join(out, label)
     tests = pd.read_csv(os.path.join(d, "tests.csv"))
     assert list(tests.columns) == _protocol_columns() + ["env_steps"]
-    cfg = dict(presets.get("baselines-smoke").runs)[label]
+    cfg = dict(presets.get("baselines-tiny").runs)[label]
     assert len(tests) == cfg.runs * cfg.n_phases * 2
     assert sorted(tests["after_episodes"].unique()) == [2, 4]  # every test_every = 2 episodes' worth
     assert sorted(tests["seed"].unique()) == [0, 1] and sorted(tests["mode"].unique()) == [0, 1]
@@ -194,7 +194,7 @@ def test_a_resumed_run_keeps_finished_seeds_and_retrains_the_rest_identically(sm
     d = os.path.join(out, "brax_sac_pendulum")
     full = pd.read_csv(os.path.join(d, "tests.csv"))
     R.atomic_write_text(os.path.join(d, "tests.csv"), full[full["run"] == 0].to_csv(index=False))  # seed 1 lost
-    cfg = dict(presets.get("baselines-smoke").runs)["brax_sac_pendulum"]
+    cfg = dict(presets.get("baselines-tiny").runs)["brax_sac_pendulum"]
     with pytest.raises(loop.RunDirError):
         B.run(cfg, out=d, progress=False)
     res = B.run(cfg, out=d, resume=True, progress=False)  # seed 0 kept, seed 1 trained again

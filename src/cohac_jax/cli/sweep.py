@@ -36,7 +36,8 @@ def sweep(
     if cpu:
         _sweep_cpu(out, only or [], jobs, collect, figures, progress)
         return
-    names = [n for n in presets.names() if n.endswith("-smoke") == smoke and not n.endswith("-cpu")]
+    # -tiny variants (tiny but not minutes-quick) belong to neither the full sweep nor the smoke one
+    names = [n for n in presets.names() if n.endswith("-smoke") == smoke and not n.endswith(("-cpu", "-tiny"))]
     if only:
         wanted = {o if not smoke or o.endswith("-smoke") else o + "-smoke" for o in only}
         unknown = wanted - set(names)

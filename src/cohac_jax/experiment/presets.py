@@ -1,9 +1,10 @@
 """Experiment presets: one small TOML file per thesis figure, in the package data `cohac_jax/assets/presets/`.
 
 A preset names the agents (or labelled variants) it compares and the config sections they share;
-its `[smoke]` table holds the overrides of its tiny variant, listed as `<name>-smoke`, and its optional `[cpu]`
-table those of its CPU-size variant (the thesis protocol with a smaller agent), listed as
-`<name>-cpu`. Keys are checked strictly: an unknown key is an error that names it and lists the allowed ones.
+its `[smoke]` table holds the overrides of its tiny variant, listed as `<name>-smoke` (a smoke variant trains
+in at most 3 minutes on a 2-core CPU, `docs/results/smoke_presets.json`; a preset whose tiny variant takes longer
+names it `[tiny]`, listed as `<name>-tiny` instead), and its optional `[cpu]` table those of its CPU-size variant
+(the thesis protocol with a smaller agent), listed as `<name>-cpu`. Keys are checked strictly: an unknown key is an error that names it and lists the allowed ones.
 
     figure = "5.3"
     title = "Pendulum, 2 modes: CoHAC vs baselines"
@@ -42,10 +43,10 @@ from cohac_jax.experiment.config import ExperimentConfig, ProtocolConfig
 SECTIONS = {"env": EnvConfig, "hac": HacConfig, "detector": DetectorConfig, "protocol": ProtocolConfig}
 # [brax]: the brax_sac / brax_ppo agents' own section (`experiment.brax_agents.BraxConfig`); the other agents ignore it
 OVERRIDABLE = {**SECTIONS, "brax": brax_baselines.BraxConfig}
-TOP_KEYS = {"figure", "title", "agents", "seeds", "moduled_level", "variants", "smoke", "cpu", *OVERRIDABLE}
+TOP_KEYS = {"figure", "title", "agents", "seeds", "moduled_level", "variants", "smoke", "tiny", "cpu", *OVERRIDABLE}
 VARIANT_KEYS = {"agent", "moduled_level", *OVERRIDABLE}
 SMOKE_KEYS = {"seeds", "agents", "title", *OVERRIDABLE}
-VARIANT_TABLES = ("smoke", "cpu")  # name suffix "-<table>" -> the preset with that table's overrides
+VARIANT_TABLES = ("smoke", "tiny", "cpu")  # name suffix "-<table>" -> the preset with that table's overrides
 
 
 def preset_dir() -> Path:
@@ -116,6 +117,8 @@ def from_dict(name: str, d: dict, smoke: bool = False, variant: str | None = Non
             raise ConfigError(f"preset '{name}': unknown variant '{variant}'; allowed: {list(VARIANT_TABLES)}")
         if variant != "smoke" and variant not in d:
             raise ConfigError(f"preset '{name}' has no [{variant}] table")
+        if variant == "smoke" and "tiny" in d:
+            raise ConfigError(f"preset '{name}': its tiny variant trains for minutes, so it is '{name}-tiny', not -smoke")
         s = d.get(variant, {})
         _check_keys(f"preset '{name}' [{variant}]", s, SMOKE_KEYS)
         d = _merge(d, s)
@@ -172,9 +175,17 @@ def _has_table(path: Path, table: str) -> bool:
 
 
 def names() -> list[str]:
-    """Every preset name: each figure's preset, its '-smoke' variant and its '-cpu' variant where it has one."""
+    """Every preset name: each figure's preset, its '-smoke' (or '-tiny') variant and its '-cpu' variant where it has one."""
     files = sorted(preset_dir().glob("*.toml"))
-    return [n for f in files for n in (f.stem, f.stem + "-smoke", *([f.stem + "-cpu"] if _has_table(f, "cpu") else []))]
+    return [
+        n
+        for f in files
+        for n in (
+            f.stem,
+            f.stem + ("-tiny" if _has_table(f, "tiny") else "-smoke"),
+            *([f.stem + "-cpu"] if _has_table(f, "cpu") else []),
+        )
+    ]
 
 
 def get(name: str) -> Preset:

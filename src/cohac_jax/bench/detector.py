@@ -37,15 +37,13 @@ from cohac_jax.bench.streams import (
     make_stream,
 )
 from cohac_jax.config import ConfigError, HacConfig
-from cohac_jax.detector.config import HYPER_FIELDS, DetectorConfig
+from cohac_jax.detector.config import HYPER_FIELDS, THESIS, DetectorConfig
 from cohac_jax.detector.cusum import HYPER_FIELDS as CUSUM_HYPER_FIELDS
 from cohac_jax.envs import make_env
 
 PyTree = Any
 ARMS = ("known", "open")
 OPEN_MAX_MODULES = 5
-# Today's readings and values of the thesis's detector (the label "thesis"), as changes to DetectorConfig().
-THESIS: dict[str, Any] = {}
 DEFAULT_STREAMS = ("pendulum/torque_sign:random", "pendulum/torque_sign:scripted", "pendulum/mass:scripted")
 
 
@@ -167,7 +165,9 @@ def evaluate(
 def record(spec: StreamSpec, label: str, cfg: DetectorConfig, per_arm: dict[str, list[dict]]) -> dict[str, Any]:
     """One JSON record: the known arm's metrics (the open arm's as `open_*`; exact modules from the open arm
     where it ran)."""
-    d0 = DetectorConfig().to_dict()
+    # relative to the thesis's detector (the shipped defaults before the action test's), so every record's
+    # `setting` reads the same whichever defaults computed it
+    d0 = THESIS.to_dict()
     setting = {k: v for k, v in cfg.to_dict().items() if d0.get(k) != v}
     n = spec.n_modes
     rec: dict[str, Any] = dict(
@@ -209,7 +209,7 @@ def run(
     """The benchmark: every setting (label -> DetectorConfig; default the shipped defaults and the thesis's)
     on every stream; one record per (stream, setting)."""
     if settings is None:
-        settings = {"defaults": DetectorConfig(), "thesis": DetectorConfig().replace(**THESIS)}
+        settings = {"defaults": DetectorConfig(), "thesis": THESIS}
     for a in arms:
         if a not in ARMS:
             raise ConfigError(f"arm '{a}' is invalid: allowed one of {list(ARMS)}")
@@ -278,7 +278,7 @@ def parse_setting(text: str, base: DetectorConfig | None = None) -> tuple[str, D
     if text == "defaults":
         return text, base
     if text == "thesis":
-        return text, DetectorConfig().replace(**THESIS)
+        return text, THESIS
     label, _, body = text.partition(":")
     if not label or not body:
         raise ConfigError(f"--setting '{text}': expected LABEL:FIELD=VALUE[,FIELD=VALUE...], 'defaults' or 'thesis'")

@@ -15,10 +15,11 @@ relative difference
 
     rho_i = ||B_i|| / (||G_i|| + ||G_i + B_i||)  in [0, 1]
 
-(Frobenius norms, over the obs rows `action_rows`, all if empty): 0 when the module's action response matches,
-1 for a flipped torque sign (B = -2G), about 0.96 between the pendulum's masses 1 and 50. For the pendulum's
-masses read its thdot row only (`action_rows = [2]`, with `action_rho = 0.75`): a linear module's action
-coefficients in the cos / sin rows are artifacts of the state nonlinearity under a state-dependent policy and
+(Frobenius norms, over the obs rows `Detector.action_rows`: `action_rows` if given, else the env's
+`action_response_rows`; all if empty): 0 when the module's action response matches, 1 for a flipped torque sign
+(B = -2G), about 0.96 between the pendulum's masses 1 and 50. The pendulum's masses need its thdot row only (its
+`action_response_rows`, with the default `action_rho = 0.75`): a linear module's action coefficients in the
+cos / sin rows are artifacts of the state nonlinearity under a state-dependent policy and
 swamp a 50 kg pendulum's response (docs/design.md).
 Module i "explains" the window when rho_i < `action_rho`. Steps with
 little action variation give no evidence: the ridge shrinks B to 0 (rho to 0), so such windows never spawn.
@@ -50,7 +51,7 @@ RIDGE = 1e-2  # ridge on each feature, relative to its mean square over the wind
 
 
 def control_mismatch(det: Detector, params, obs: Array, action: Array, next_obs: Array, rows: Array):
-    """rho_i (module docstring; on the obs rows `action_rows`, all if empty) of every slot on the window rows
+    """rho_i (module docstring; on the obs rows `det.action_rows`, all if empty) of every slot on the window rows
     `rows`, shape (max_modules,), and each slot's action block B_i (all obs rows), shape (max_modules, action_dim,
     obs_dim)."""
     n = jnp.maximum(jnp.sum(rows), 1).astype(obs.dtype)
@@ -61,7 +62,7 @@ def control_mismatch(det: Detector, params, obs: Array, action: Array, next_obs:
     lam = RIDGE * n * (jnp.sum(Xc * Xc, 0) / n + 1e-8)
     A = Xc.T @ Xc + jnp.diag(lam)
     ad = action.shape[1]
-    rows_read = list(det.cfg.action_rows)
+    rows_read = list(det.action_rows)  # `action_rows`, else the env's rows
 
     def one(p):
         pred = det.predict(p, obs, action)

@@ -75,8 +75,9 @@ class DetectorConfig(_Base):
     normalise: str = "step"
     # "residual": s' = s + f(s, a); "direct": s' = f(s, a) (the thesis's T_i(s, a) -> s')
     predict: str = "residual"
-    # close the window at every episode end too (modes change only between episodes), so no window mixes modes
-    close_at_episode_end: bool = False
+    # close the window at every episode end too (modes change only between episodes), so no window mixes modes.
+    # On by default since the action test became the default (docs/design.md); the thesis's reading: False.
+    close_at_episode_end: bool = True
     # Which detector: "softmax" (the thesis's, `detector.tracker`) or "cusum" (a calibrated sequential test of Gaussian
     # next-state models, `detector.cusum`). The cusum_* fields below are read by "cusum" only.
     kind: str = "softmax"
@@ -90,17 +91,26 @@ class DetectorConfig(_Base):
     cusum_settle_windows: int = 2
     # Floor on every per-dimension standard deviation (obs units).
     cusum_min_std: float = 1e-3
-    # The window step's spawn / switch test (kind "softmax"): "thesis" (a fresh candidate's in-sample window loss)
-    # or "action" (does the window's response to the action match a module's? `detector.action`; beyond the
-    # thesis). Both fields were added after runs existed: checkpoint.NEUTRAL_FIELDS keeps old fingerprints.
-    spawn_test: str = "thesis"
-    # "action": a module explains a window while its control-Jacobian mismatch rho (in [0, 1]) is below this.
-    action_rho: float = 0.5
-    # "action": the obs rows rho reads (() = all). The pendulum's (2,) = thdot: a torque moves the velocity within
-    # a step; a linear module's action coefficients in the cos/sin rows are artifacts of the state nonlinearity
-    # under a state-dependent policy and swamp the response of a 50 kg pendulum (docs/design.md). Added after runs
-    # existed: checkpoint.NEUTRAL_FIELDS keeps old fingerprints.
-    action_rows: tuple[int, ...] = ()
+    # The window step's spawn / switch test (kind "softmax"): "thesis" (a fresh candidate's in-sample window loss),
+    # "action" (does the window's response to the action match a module's? `detector.action`; beyond the thesis) or
+    # "auto", the default: "action" where it combines (kind "softmax" without persistent_buffer), else "thesis"
+    # (`test`). A field's default can't see which other fields the user set, so the fallback is a rule on the
+    # resolved config, never a silent change of an explicit choice: "action" with persistent_buffer or cusum is an
+    # error. Evidence (docs/design.md, "The default detector"): fig5_3 cohac 0.62 +- 0.62 with "thesis", 0.986 +-
+    # 0.037 with "action". Fields added after runs existed: checkpoint.NEUTRAL_FIELDS keeps old fingerprints, and
+    # every thesis preset pins the thesis's values in its [detector] table.
+    spawn_test: str = "auto"
+    # "action": a module explains a window while its control-Jacobian mismatch rho (in [0, 1]) is below this. 0.75:
+    # the pendulum's masses 1 / 0.1 / 50 on the thdot row need it (0.967 matched accuracy on `cohac detector-bench`
+    # seeds 100-119, 0.676 at 0.5 on all rows); the torque sign (rho ~ 1) is as good at 0.75 as at 0.5 (0.986 on
+    # the scripted stream, 0.990-0.996 on the trained ones), and the ant's qvel rows give 0.988-0.996 at 0.75.
+    action_rho: float = 0.75
+    # "action": the obs rows rho reads. "env" (default; a string so that TOML and JSON can write it): the env's
+    # `action_response_rows` (the pendulum's (2,) = thdot, the ant's 14 qvel rows); () = every row. Why not every
+    # row: a linear module's action coefficients in the pendulum's cos/sin rows are artifacts of the state
+    # nonlinearity under a state-dependent policy and swamp the response of a 50 kg pendulum (docs/design.md).
+    # () is the neutral value (checkpoint.NEUTRAL_FIELDS).
+    action_rows: tuple[int, ...] | str = "env"
 
     def __post_init__(self) -> None:
         if isinstance(self.hidden, list):
@@ -136,22 +146,50 @@ class DetectorConfig(_Base):
         _float(self, "cusum_drift", 0.0, 1e6)
         _int(self, "cusum_settle_windows", 0)
         _float(self, "cusum_min_std", 0.0, 1e6, lo_open=True)
-        _choice(self, "spawn_test", ("thesis", "action"))
+        _choice(self, "spawn_test", ("auto", "thesis", "action"))
         _float(self, "action_rho", 0.0, 1.0, lo_open=True, hi_open=True)
         rows = self.action_rows
-        if not (
+        if rows != "env" and not (
             isinstance(rows, tuple)
             and all(isinstance(r, int) and not isinstance(r, bool) and r >= 0 for r in rows)
             and len(set(rows)) == len(rows)
         ):
-            _fail("DetectorConfig", "action_rows", rows, "a tuple of distinct non-negative ints (obs rows; () = all)")
-        if self.spawn_test == "action" and (self.persistent_buffer or self.kind != "softmax"):
-            _fail("DetectorConfig", "spawn_test", self.spawn_test, "'thesis' with persistent_buffer or kind != softmax")
+            _fail(
+                "DetectorConfig",
+                "action_rows",
+                rows,
+                "'env' (the env's rows) or a list of distinct non-negative ints (obs rows; [] = all)",
+            )
+        if self.spawn_test == "action" and not self.action_combines:
+            _fail(
+                "DetectorConfig",
+                "spawn_test",
+                self.spawn_test,
+                "'thesis' or 'auto' with persistent_buffer or kind != softmax (the action test has no such variant)",
+            )
+
+    @property
+    def action_combines(self) -> bool:
+        """Whether the action test exists for this config: the softmax detector without the persistent buffer."""
+        return self.kind == "softmax" and not self.persistent_buffer
+
+    @property
+    def test(self) -> str:
+        """The window test that runs: `spawn_test`, with "auto" resolved ("action" where it combines, else "thesis")."""
+        if self.spawn_test != "auto":
+            return self.spawn_test
+        return "action" if self.action_combines else "thesis"
 
     @property
     def spawn_cap(self) -> int:
         """Live modules beyond which no candidate is trained."""
         return self.max_modules if self.known_modes is None else self.known_modes
+
+
+# The thesis's detector as every run computed it before the action test became the default: what the presets that
+# reproduce the thesis pin in their [detector] tables, and the detector section of detector-less agents' canonical
+# configs (`experiment.agents.canonical`), so their fingerprints and job keys stay as they were.
+THESIS = DetectorConfig(spawn_test="thesis", close_at_episode_end=False, action_rho=0.5, action_rows=())
 
 
 # ----------------------------------------------------------------------------------------------

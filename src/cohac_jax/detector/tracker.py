@@ -104,10 +104,20 @@ class Detector:
     obs_dim: int
     action_dim: int
     cfg: DetectorConfig = field(default_factory=DetectorConfig)
+    # The env's obs rows that respond to its actions within a step (`Env.action_response_rows`; () = every row): what
+    # the action test reads unless `cfg.action_rows` is given. Static: part of the compiled program, not the state.
+    env_rows: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
-        if self.cfg.action_rows and max(self.cfg.action_rows) >= self.obs_dim:
-            _fail("DetectorConfig", "action_rows", self.cfg.action_rows, f"obs rows below obs_dim = {self.obs_dim}")
+        for name, rows in (("action_rows", self.action_rows), ("env_rows", self.env_rows)):
+            if rows and max(rows) >= self.obs_dim:
+                _fail("DetectorConfig", name, rows, f"obs rows below obs_dim = {self.obs_dim}")
+
+    @property
+    def action_rows(self) -> tuple[int, ...]:
+        """The obs rows the action test reads (() = every row): `cfg.action_rows` if given, else the env's."""
+        rows = self.cfg.action_rows
+        return self.env_rows if rows == "env" else rows  # type: ignore[return-value]
 
     @property
     def net(self) -> MLP:
@@ -316,7 +326,7 @@ class Detector:
         return jax.lax.cond(self.window_full(state), self._update, lambda s, k: s, state, key)
 
     def _update(self, state: DetectorState, key: Array) -> DetectorState:
-        if self.cfg.spawn_test == "action":  # beyond the thesis: the action-response test
+        if self.cfg.test == "action":  # beyond the thesis: the action-response test ("auto" resolved)
             return detector_action.update(self, state, key)
         cfg, M, hp = self.cfg, self.cfg.max_modules, state.hp
         k_cand, k_active = jax.random.split(key)

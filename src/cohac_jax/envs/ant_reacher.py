@@ -319,6 +319,11 @@ class AntReacher(Env):
     def obs_dim(self) -> int:
         return N_QPOS + N_QVEL
 
+    @property
+    def action_response_rows(self) -> tuple[int, ...]:
+        # qvel (obs rows 15-28): the joint torques move the velocities within an action; qpos follows through them
+        return tuple(range(N_QPOS, N_QPOS + N_QVEL))
+
     # --- modes ----------------------------------------------------------------------------
     def build_mode_table(self, table: ModeTable) -> AntParams:
         sign = np.asarray(table.column("torque_sign"), np.float32)[:, None]

@@ -107,6 +107,13 @@ class Env(abc.ABC):
         return self.action_space.dim
 
     @property
+    def action_response_rows(self) -> tuple[int, ...]:
+        """The obs rows an action moves within one step (() = every row): what the context detector's action test
+        reads by default (`DetectorConfig.action_rows`). A mode table changes the physics, not the obs layout, so
+        every mode set of an env shares its rows."""
+        return ()
+
+    @property
     def end_goal_dim(self) -> int:
         return len(self.end_goal_thresholds)
 

@@ -53,6 +53,11 @@ class Pendulum(Env):
     subgoal_thresholds: tuple[float, ...] = (0.16581, 0.6)
 
     @property
+    def action_response_rows(self) -> tuple[int, ...]:
+        # thdot: the torque moves the velocity within a step; cos / sin th follow only through it
+        return (2,)
+
+    @property
     def obs_dim(self) -> int:
         return 3
 

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import jax
 
 from cohac_jax.config import ConfigError, HacConfig
-from cohac_jax.detector.config import DetectorConfig
+from cohac_jax.detector.config import THESIS, DetectorConfig
 from cohac_jax.detector.cusum import CusumDetector
 from cohac_jax.detector.tracker import Detector
 from cohac_jax.envs.base import Env
@@ -41,7 +41,7 @@ def canonical(cfg):
     equal (fig5_3's hac, with that preset's detector section, is fig5_5's hac). `cohac grid` and `cohac sweep
     --cpu` train each canonical config once; tests/test_grid.py checks the built agents and tables agree."""
     if cfg.agent in DETECTORLESS:
-        return cfg.replace(detector=DetectorConfig())
+        return cfg.replace(detector=THESIS)  # the defaults these keys were made with, before the action test's
     return cfg
 
 
@@ -117,6 +117,7 @@ def make_agent(
     # detector agents: cohac, flat_cohac, cohac_buffer
     if name == "cohac_buffer":
         detector_cfg = detector_cfg.replace(persistent_buffer=True)
-    detector = (CusumDetector if detector_cfg.kind == "cusum" else Detector)(env.obs_dim, env.action_dim, detector_cfg)
+    kind = CusumDetector if detector_cfg.kind == "cusum" else Detector
+    detector = kind(env.obs_dim, env.action_dim, detector_cfg, env_rows=env.action_response_rows)
     hac = build(env, hac_cfg, n_modules=per_level(detector_cfg.max_modules))
     return Agent(name, hac, Wiring(tracker=detector, moduled_level=moduled_level, n_modes=n_modes))

@@ -10,7 +10,7 @@ import pytest
 from scipy.optimize import linear_sum_assignment
 
 from cohac_jax.config import ConfigError
-from cohac_jax.detector.config import DetectorConfig
+from cohac_jax.detector.config import THESIS, DetectorConfig
 from cohac_jax.detector.tracker import Detector
 
 # Three clearly different modes: mode 1 is mode 0 with the action's sign flipped (as the pendulum's torque_sign
@@ -94,7 +94,7 @@ def simulate(cfg: DetectorConfig, n_modes: int, n_blocks: int, block: int, seed:
     return det, st, jax.tree_util.tree_map(np.asarray, tr), mode
 
 
-UNKNOWN = DetectorConfig(max_modules=5, known_modes=None, **TEST)
+UNKNOWN = THESIS.replace(max_modules=5, known_modes=None, **TEST)
 
 
 @pytest.fixture(scope="module")
@@ -111,13 +111,13 @@ def unknown_three():
 @pytest.fixture(scope="module")
 def known_three():
     """3 modes, known; windows straddle every change."""
-    return simulate(DetectorConfig(max_modules=3, known_modes=3, **TEST), n_modes=3, n_blocks=9, block=STRADDLE)
+    return simulate(THESIS.replace(max_modules=3, known_modes=3, **TEST), n_modes=3, n_blocks=9, block=STRADDLE)
 
 
 @pytest.fixture(scope="module")
 def known_two():
     """The default 2 slots (thesis's pendulum: torque sign), windows straddle every change."""
-    return simulate(DetectorConfig(max_modules=2, **TEST), n_modes=2, n_blocks=8, block=STRADDLE)
+    return simulate(THESIS.replace(max_modules=2, **TEST), n_modes=2, n_blocks=8, block=STRADDLE)
 
 
 CASES = ["unknown_two", "unknown_three", "known_three", "known_two"]
@@ -170,7 +170,7 @@ def test_lambdas_are_a_distribution_over_live_modules_at_every_step(case, reques
 
 
 def test_persistent_buffer_and_mlp_variants_run():
-    cfg = DetectorConfig(max_modules=3, persistent_buffer=True, buffer_size=2000, hidden=(32, 32), **TEST)
+    cfg = THESIS.replace(max_modules=3, persistent_buffer=True, buffer_size=2000, hidden=(32, 32), **TEST)
     det, st, tr, mode = simulate(cfg, n_modes=2, n_blocks=4, block=ALIGNED, seed=1)
     assert int(st.buffer.size.sum()) == min(int(st.n_windows) * WINDOW, 2000 * int(st.live.sum()))
     assert int(st.buffer.size[st.live].min()) > 0  # each live module owns transitions
@@ -183,7 +183,7 @@ def test_persistent_buffer_and_mlp_variants_run():
 # Mechanics
 # ----------------------------------------------------------------------------------------------
 def test_init_observe_and_update_mechanics():
-    cfg = DetectorConfig(max_modules=3, window=4, batch_size=2, warmup_windows=0)
+    cfg = THESIS.replace(max_modules=3, window=4, batch_size=2, warmup_windows=0)
     det = Detector(3, 1, cfg)
     st = det.init(jax.random.PRNGKey(0))
     assert st.live.tolist() == [True, False, False] and int(st.active) == 0
@@ -216,7 +216,7 @@ def test_init_observe_and_update_mechanics():
 
 
 def test_scores_are_softmax_of_unit_mean_losses_over_the_mask():
-    det = Detector(3, 1, DetectorConfig(max_modules=3, sigma=0.5))
+    det = Detector(3, 1, THESIS.replace(max_modules=3, sigma=0.5))
     losses = jnp.array([1.0, 3.0, 100.0])
     mask = jnp.array([True, True, False])
     normed = np.array([0.5, 1.5])  # unit mean over the two live modules
@@ -231,7 +231,7 @@ def test_scores_are_softmax_of_unit_mean_losses_over_the_mask():
 # Batching over runs
 # ----------------------------------------------------------------------------------------------
 def test_vmap_over_runs_equals_running_alone():
-    cfg = DetectorConfig(max_modules=3, **{**TEST, "window": 100, "warmup_windows": 3})
+    cfg = THESIS.replace(max_modules=3, **{**TEST, "window": 100, "warmup_windows": 3})
     det = Detector(3, 1, cfg)
     data = [stream(2, 4, seed=s, block=700)[0] for s in range(3)]
     obs, act, nxt = (jnp.stack(x) for x in zip(*data, strict=True))

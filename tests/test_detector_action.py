@@ -9,7 +9,7 @@ from test_detector import A0, B0, UNKNOWN, matched, simulate, stream
 from cohac_jax.checkpoint import fingerprint
 from cohac_jax.config import ConfigError
 from cohac_jax.detector.action import control_mismatch
-from cohac_jax.detector.config import DetectorConfig
+from cohac_jax.detector.config import THESIS, DetectorConfig
 from cohac_jax.detector.tracker import Detector
 
 
@@ -49,11 +49,12 @@ def test_fields_are_checked_and_fingerprint_neutral():
     with pytest.raises(ConfigError, match="action_rows"):
         Detector(3, 1, DetectorConfig(action_rows=(3,)))  # a row the obs doesn't have
     assert DetectorConfig(action_rows=[2]).action_rows == (2,)  # a TOML list
-    d = DetectorConfig().to_dict()
+    d = THESIS.to_dict()  # the thesis's detector: its fingerprint as before these fields existed
     old = {k: v for k, v in d.items() if k not in ("spawn_test", "action_rho", "action_rows")}
     assert fingerprint({"detector": d}) == fingerprint({"detector": old})
-    assert fingerprint({"detector": DetectorConfig(spawn_test="action").to_dict()}) != fingerprint({"detector": old})
-    assert fingerprint({"detector": DetectorConfig(action_rows=(2,)).to_dict()}) != fingerprint({"detector": old})
+    assert fingerprint({"detector": THESIS.replace(spawn_test="action").to_dict()}) != fingerprint({"detector": old})
+    assert fingerprint({"detector": THESIS.replace(action_rows=(2,)).to_dict()}) != fingerprint({"detector": old})
+    assert fingerprint({"detector": DetectorConfig().to_dict()}) != fingerprint({"detector": old})  # the default
 
 
 def test_action_rows_read_only_the_named_rows():

@@ -86,7 +86,9 @@ def test_tiny_benchmark_end_to_end(tmp_path):
         "defaults",
         [0, 1],
     )
-    assert r["setting"] == {"window": 50, "batch_size": 10, "warmup_windows": 2}
+    # relative to the thesis's detector: the default test's fields, then the tiny sizes
+    default_test = {"spawn_test": "auto", "close_at_episode_end": True, "action_rho": 0.75, "action_rows": "env"}
+    assert r["setting"] == {"window": 50, "batch_size": 10, "warmup_windows": 2, **default_test}
     assert 0.5 <= r["matched_accuracy"] <= 1.0  # Hungarian matching never scores below the majority mode share
     json.dumps(recs)  # the --json records are plain JSON
     # the stream came from the cache the second time, and is the same

@@ -172,7 +172,7 @@ def record(spec: StreamSpec, label: str, cfg: DetectorConfig, per_arm: dict[str,
     n = spec.n_modes
     rec: dict[str, Any] = dict(
         env=spec.env,
-        mode_set=f"{spec.env}/{spec.modes}",
+        mode_set=f"{spec.env}/{spec.modes_label}",
         policy=spec.policy,
         label=label,
         setting=setting,
@@ -180,6 +180,8 @@ def record(spec: StreamSpec, label: str, cfg: DetectorConfig, per_arm: dict[str,
         blocks=spec.blocks,
         schedule=spec.order,
     )
+    if spec.mode_table is not None:
+        rec["mode_table"] = {k: list(v) for k, v in spec.mode_table}
     for arm, rows in per_arm.items():
         pre = "" if arm == "known" else "open_"
         rec[pre + "seeds"] = [r["seed"] for r in rows]

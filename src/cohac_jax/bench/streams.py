@@ -42,6 +42,24 @@ PAD = 10_000  # stream lengths are padded to a multiple of this
 STREAM_VERSION = 2  # bump when stream generation changes: old cache files are then ignored
 
 
+def _parse_table(text: str, body: str) -> tuple[tuple[str, tuple], ...]:
+    """'length=0.5,1.0;mass=1,2' (or 'length=[0.5,1.0]') -> ((param, values), ...); the values are checked by
+    `EnvConfig` (`envs/mode_table.py`), which names the parameter."""
+    out = []
+    for item in body.split(";"):
+        k, eq, v = item.partition("=")
+        try:
+            vals = json.loads(v) if v.strip().startswith("[") else [json.loads(x) for x in v.split(",")]
+        except json.JSONDecodeError:
+            vals = None
+        if not eq or not k.strip() or not isinstance(vals, list) or not vals:
+            raise ConfigError(
+                f"stream '{text}': '{item}' is not PARAM=V1,V2,... (one value per mode, e.g. length=0.5,1.0)"
+            )
+        out.append((k.strip(), tuple(tuple(x) if isinstance(x, list) else x for x in vals)))
+    return tuple(out)
+
+
 @dataclass(frozen=True)
 class StreamSpec:
     """One stream family; a seed picks one stream of it."""
@@ -54,11 +72,17 @@ class StreamSpec:
     schedule: str | None = None  # None: cyclic for 2 modes, random for more
     policy_dir: str | None = None  # results directory of the trained policy
     max_actions: int | None = None  # episode budget (None: the env's, 1000; a trained policy: its own)
+    # a user's mode table (envs/mode_table.py), ((param, (one value per mode)), ...), in place of the named set
+    # `modes` (then "custom"); hashable so a spec stays a value
+    mode_table: tuple[tuple[str, tuple], ...] | None = None
 
     def __post_init__(self) -> None:
         from cohac_jax.config import EnvConfig
+        from cohac_jax.envs.mode_table import CUSTOM
 
-        EnvConfig(name=self.env, modes=self.modes)  # validates env and mode set
+        if self.mode_table is not None:
+            object.__setattr__(self, "modes", CUSTOM)
+        EnvConfig(**self._env_fields())  # validates env and mode set / table (errors name the field)
         if self.policy not in POLICIES:
             _fail("StreamSpec", "policy", self.policy, f"one of {list(POLICIES)}")
         if self.policy == "trained" and not self.policy_dir:
@@ -69,25 +93,52 @@ class StreamSpec:
         if self.max_actions is not None:
             _int(self, "max_actions", 1, 100_000)
 
+    def _env_fields(self) -> dict[str, Any]:
+        if self.mode_table is None:
+            return dict(name=self.env, modes=self.modes)
+        return dict(name=self.env, mode_table=dict(self.mode_table))
+
     @classmethod
     def parse(cls, text: str, policy_dir: str | None = None, **kw: Any) -> StreamSpec:
-        """'pendulum/torque_sign:scripted' -> a spec."""
+        """'pendulum/torque_sign:scripted' -> a spec of a named mode set; 'pendulum/length=0.5,1.0:scripted' (or
+        'length=[0.5,1.0]'; several parameters joined by ';', e.g. 'length=0.5,1.0;mass=1,2') -> one of a user's
+        mode table, one value per mode (`envs/mode_table.py`'s parameters)."""
         try:
             where, policy = text.split(":")
             env, modes = where.split("/")
         except ValueError:
             raise ConfigError(
-                f"stream '{text}': expected ENV/MODES:POLICY, e.g. pendulum/torque_sign:scripted"
+                f"stream '{text}': expected ENV/MODES:POLICY, e.g. pendulum/torque_sign:scripted or "
+                "pendulum/length=0.5,1.0:scripted"
             ) from None
-        return cls(env=env, modes=modes, policy=policy, policy_dir=policy_dir if policy == "trained" else None, **kw)
+        pd = policy_dir if policy == "trained" else None
+        if "=" not in modes:
+            return cls(env=env, modes=modes, policy=policy, policy_dir=pd, **kw)
+        return cls(env=env, policy=policy, policy_dir=pd, mode_table=_parse_table(text, modes), **kw)
+
+    @property
+    def modes_label(self) -> str:
+        """The named set, or the user's table as written on the command line ('length=0.5,1')."""
+        if self.mode_table is None:
+            return self.modes
+        return ";".join(f"{k}=" + ",".join(json.dumps(v) for v in vals) for k, vals in self.mode_table)
+
+    @property
+    def mode_set(self) -> str | Any:
+        """What `Env.mode_table` / `Env.table_of` take: the named set, or the validated user table."""
+        from cohac_jax.config import EnvConfig
+
+        return self.modes if self.mode_table is None else EnvConfig(**self._env_fields()).table
 
     @property
     def name(self) -> str:
-        return f"{self.env}/{self.modes}:{self.policy}"
+        return f"{self.env}/{self.modes_label}:{self.policy}"
 
     @property
     def n_modes(self) -> int:
-        return {"stationary": 1, "torque_sign": 2, "mass": 3}[self.modes]
+        from cohac_jax.config import EnvConfig
+
+        return EnvConfig(**self._env_fields()).n_modes
 
     @property
     def order(self) -> str:
@@ -101,6 +152,8 @@ class StreamSpec:
 
     def key(self) -> str:
         d = dataclasses.asdict(self)
+        if self.mode_table is None:
+            d.pop("mode_table")  # the named sets' keys are as before mode tables existed
         d.update(version=STREAM_VERSION, switch_every=self.episodes_per_block(), schedule=self.order)
         if self.env == "ant_reacher" and self.policy == "random":
             d["engine"] = "mujoco-c"  # `bench.ant_streams` (the pendulum's keys are unchanged)
@@ -306,13 +359,13 @@ def _generate(spec: StreamSpec, seeds: list[int]) -> list[dict[str, np.ndarray]]
 
         env = make_env(spec.env, spec.max_actions)
         for s, m in zip(seeds, modes, strict=True):
-            d = ant_streams.rollouts(env, spec.modes, m, s, spec.policy)
+            d = ant_streams.rollouts(env, spec.mode_set, m, s, spec.policy)
             d.pop("goal")  # not a stream field (the cache files keep their keys)
             out.append(d)
         return out
     if spec.policy in ("random", "scripted"):
         env = make_env(spec.env, spec.max_actions)
-        table = env.mode_table(spec.modes)
+        table = env.mode_table(spec.mode_set)
         for s, m in zip(seeds, modes, strict=True):
             obs, a, o2, valid, _ = jax.device_get(
                 _rollouts(env, spec.policy, table, jnp.asarray(m), jax.random.PRNGKey(s))
@@ -342,7 +395,7 @@ def _generate(spec: StreamSpec, seeds: list[int]) -> list[dict[str, np.ndarray]]
     agent_state = jax.tree_util.tree_map(lambda x: x[pick], state.agent)
     keys = jnp.stack([jax.random.split(jax.random.PRNGKey(s), E) for s in seeds])
     obs, a, o2, count = jax.device_get(
-        _policy_rollouts(agent, rec, spec.modes, agent_state, jnp.asarray(np.stack(modes)), keys)
+        _policy_rollouts(agent, rec, spec.mode_set, agent_state, jnp.asarray(np.stack(modes)), keys)
     )
     for j, m in enumerate(modes):
         valid = np.arange(T)[None, :] < count[:, j, None]  # (E, T)

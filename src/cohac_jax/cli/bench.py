@@ -91,7 +91,11 @@ def _bench(B, workload: str, counts: list[int], episodes: int, max_actions, json
 
 def detector_bench(
     streams: Annotated[
-        list[str] | None, typer.Option(help="ENV/MODES:POLICY, repeatable (policies: random, scripted, trained)")
+        list[str] | None,
+        typer.Option(
+            help="ENV/MODES:POLICY, repeatable (policies: random, scripted, trained); MODES a named set or a mode "
+            "table, PARAM=V1,V2[;PARAM=...] (one value per mode), e.g. pendulum/length=0.5,1.0:scripted"
+        ),
     ] = None,
     setting: Annotated[
         list[str] | None,

@@ -42,7 +42,7 @@ def test_cpu_presets_run_the_thesis_protocol_with_the_detector_spelled_out():
                 0.95,
             ), label
     jobs = cpu_sweep.make_jobs()
-    assert len(jobs) == 13
+    assert len(jobs) == 16  # 13 of the thesis's detector, 3 of the default detector (cohac_action)
     assert [j.uses_detector for j in jobs] == sorted(j.uses_detector for j in jobs)  # detector-free first
     uses = {j.uses[0]: set(j.uses) for j in jobs}
     assert uses[("fig5_3-cpu", "cohac")] == {
@@ -52,6 +52,11 @@ def test_cpu_presets_run_the_thesis_protocol_with_the_detector_spelled_out():
         ("fig5_13-cpu", "cohac"),
         ("beyond-cpu", "cohac"),
     }
+    # the default detector's run: one job for the figures that share fig5_3-cpu's cohac, one each for 3 and 5 modules
+    action = {("fig5_3-cpu", "cohac_action"), ("fig5_6-cpu", "cohac_action"), ("fig5_13-cpu", "cohac_action")}
+    assert uses[("fig5_3-cpu", "cohac_action")] == action
+    assert uses[("fig5_9-cpu", "cohac_action")] == {("fig5_9-cpu", "cohac_action")}
+    assert uses[("fig5_11-cpu", "cohac_action")] == {("fig5_11-cpu", "cohac_action")}
     assert uses[("fig5_3-cpu", "hac")] == {("fig5_3-cpu", "hac"), ("fig5_5-cpu", "hac")}
     oracle = {("fig5_6-cpu", "oracle"), ("fig5_11-cpu", "oracle"), ("fig5_14-cpu", "oracle")}
     assert uses[("fig5_6-cpu", "oracle")] == oracle

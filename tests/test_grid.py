@@ -47,7 +47,9 @@ def test_resolve_trains_a_shared_agent_once():
     assert uses["fig5_3-smoke-cohac"] == ["beyond-smoke/cohac", "fig5_3-smoke/cohac", "fig5_6-smoke/cohac"]
     assert uses["fig5_3-smoke-hac"] == ["fig5_3-smoke/hac", "fig5_5-smoke/hac"]  # detector section ignored
     assert uses["fig5_6-smoke-oracle"] == ["fig5_11-smoke/oracle", "fig5_6-smoke/oracle"]
-    assert len(jobs) == 8  # 4 + 1 + 2 + 2 + 3 = 12 preset agents, 4 of them repeats
+    # fig5_3 and fig5_6 share their cohac_action (the default detector), fig5_11's has 5 modules
+    assert uses["fig5_3-smoke-cohac_action"] == ["fig5_3-smoke/cohac_action", "fig5_6-smoke/cohac_action"]
+    assert len(jobs) == 10  # 5 + 1 + 3 + 3 + 3 = 15 preset agents, 5 of them repeats
     # each member keeps its preset's own config (fig5_5 has no detector section)
     hac = next(j for j in jobs if j.name == "fig5_3-smoke-hac")
     assert hac.members[0].config != hac.members[1].config

@@ -25,7 +25,9 @@ Array = jax.Array
 class DetectorConfig(_Base):
     """Hyper-parameters of the context detector. Defaults are chosen for the pendulum: obs
     [cos th, sin th, thdot], 1-d torque in [-2, 2], 0.02 s per action, modes switch every 200 episodes
-    (at least about 10^4 primitive steps once episodes are short, 2 * 10^5 while they last 1000 steps)."""
+    (at least about 10^4 primitive steps once episodes are short, 2 * 10^5 while they last 1000 steps).
+    The window test is the action-response test on the env's action-response rows (`spawn_test`, `action_rows`);
+    `THESIS` below is the thesis's detector, which the presets that reproduce the thesis pin."""
 
     # Static number of module slots. The thesis's known-modes pendulum has 2 modes (torque sign).
     max_modules: int = 2

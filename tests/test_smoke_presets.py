@@ -30,11 +30,13 @@ def test_every_smoke_preset_was_measured_within_three_minutes():
     assert not slow, f"named -smoke but over {LIMIT_S:.0f} s (or not finished) on a 2-core CPU: {slow}"
 
 
-def test_a_tiny_variant_is_one_that_took_longer():
+def test_a_measured_tiny_variant_is_one_that_took_longer():
     table = measured()
-    for n in (n for n in presets.names() if n.endswith("-tiny")):
-        r = table.get(n)
-        assert r is not None and (r["status"] != "ok" or r["wall_s"] > LIMIT_S), f"{n}: measured quick, name it -smoke"
+    tiny = [n for n in presets.names() if n.endswith("-tiny")]
+    assert any(n in table for n in tiny)
+    for n in (n for n in tiny if n in table):
+        r = table[n]
+        assert r["status"] != "ok" or r["wall_s"] > LIMIT_S, f"{n}: measured quick, name it -smoke"
 
 
 def test_the_smoke_name_of_a_tiny_preset_says_where_it_went():

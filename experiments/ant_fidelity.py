@@ -10,7 +10,7 @@ it only in the friction pyramid's frame, tests/test_ant.py); the fast model runs
 
   goal_rate      the scripted trot (`ant_streams.gait_action` with HAC's level-0 exploration, mode-aware as the
                  scripted stream: command = sign x gait) from `--episodes` starts and goals per mode (seeds
-                 1000 + i, `ant_streams._start`), 1000 actions at most; the fraction that reach the end-goal
+                 1000 + i, `ant_streams.episode_start`), 1000 actions at most; the fraction that reach the end-goal
                  thresholds, per physics.
   displacement   one action of the fast model from states of thesis trajectories (the scripted trot in the mode,
                  and uniform random actions x the mode's sign; `--state_episodes` x `--state_actions` each) with the
@@ -92,19 +92,19 @@ def goal_rate_c(env, mode: int, n: int) -> tuple[float, float]:
     hits, lens = 0, []
     for e in range(n):
         rng = np.random.default_rng(1000 + e)
-        goal, q0 = S._start(env, rng)
-        _, _, nxt = S._scripted_episode(env, m, d, SIGN[mode], q0, goal, rng)
-        hits += bool(S._hits(env, nxt[-1], goal))
+        goal, q0 = S.episode_start(env, rng)
+        _, _, nxt = S.scripted_episode(env, m, d, SIGN[mode], q0, goal, rng)
+        hits += bool(S.goal_hits(env, nxt[-1], goal))
         lens.append(len(nxt))
     return hits / n, float(np.mean(lens))
 
 
 def goal_rate_fast_mjx(mode: int, n: int) -> tuple[float, float]:
-    """The scripted episode of `ant_streams._scripted_episode`, n episodes side by side in MJX (the same random
+    """The scripted episode of `ant_streams.scripted_episode`, n episodes side by side in MJX (the same random
     draws per episode, in the same order)."""
-    joints = S._joint_index(FAST.mj_model)
+    joints = S.joint_index(FAST.mj_model)
     rngs = [np.random.default_rng(1000 + e) for e in range(n)]
-    starts = [S._start(FAST, r) for r in rngs]
+    starts = [S.episode_start(FAST, r) for r in rngs]
     goals = np.stack([g for g, _ in starts])
     params = _params(np.full(n, mode))
     state = _fast_states(
@@ -127,7 +127,7 @@ def goal_rate_fast_mjx(mode: int, n: int) -> tuple[float, float]:
             act[i] = np.clip(a, -1.0, 1.0)
         state = _fast_step(params, state, jnp.asarray(act))
         obs = np.asarray(jax.vmap(FAST.observe)(state), np.float64)
-        hit = ~done & S._hits(FAST, obs, goals)
+        hit = ~done & S.goal_hits(FAST, obs, goals)
         length[hit] = t + 1
         done |= hit
         if done.all():
@@ -143,12 +143,12 @@ def thesis_states(mode: int) -> dict[str, np.ndarray]:
     action, and the thesis's qpos after it."""
     m = THESIS.mj_model
     d = mujoco.MjData(m)
-    joints = S._joint_index(m)
+    joints = S.joint_index(m)
     rng = np.random.default_rng(500 + mode)
     rows = {k: [] for k in ("qpos", "qvel", "warm", "action", "next_qpos", "policy")}
     for _ in range(N_STATE_EP):
         for policy in ("scripted", "random"):
-            goal, q0 = S._start(THESIS, rng)
+            goal, q0 = S.episode_start(THESIS, rng)
             mujoco.mj_resetData(m, d)
             d.qpos[:] = q0
             mujoco.mj_forward(m, d)
@@ -233,7 +233,7 @@ def random_episodes(n: int) -> dict:
     rng = np.random.default_rng(7)
     T = FAST.max_actions
     modes = np.arange(n) % 2
-    starts = np.stack([S._start(FAST, rng)[1] for _ in range(n)])
+    starts = np.stack([S.episode_start(FAST, rng)[1] for _ in range(n)])
     acts = rng.uniform(-1.0, 1.0, (n, T, 8))
     # thesis, C: one open-loop rollout per episode
     m = THESIS.mj_model

@@ -65,13 +65,13 @@ def _thesis_states(thesis, n_ep: int, T: int):
     """States (with warm start) before each action of thesis-C scripted trots in both modes, the command and mode."""
     m = thesis.mj_model
     d = mujoco.MjData(m)
-    joints = S._joint_index(m)
+    joints = S.joint_index(m)
     rng = np.random.default_rng(3)
     rows = []
     for ep in range(n_ep):
         mode = ep % 2
         sign = -1.0 if mode else 1.0
-        goal, q0 = S._start(thesis, rng)
+        goal, q0 = S.episode_start(thesis, rng)
         mujoco.mj_resetData(m, d)
         d.qpos[:] = q0
         mujoco.mj_forward(m, d)

@@ -20,7 +20,7 @@ def _loop_rollouts(env, modes, episode_modes, seed):
     for m in episode_modes:
         model, sign = models[int(m)]
         d = mujoco.MjData(model)
-        goal, qpos0 = ant_streams._start(env, rng)
+        goal, qpos0 = ant_streams.episode_start(env, rng)
         d.qpos[:] = qpos0
         mujoco.mj_forward(model, d)
         o = np.r_[d.qpos, d.qvel].astype(np.float32)
@@ -96,7 +96,7 @@ def test_scripted_ant_knows_its_mode_and_travels_to_its_goal_in_both():
     assert np.all(prog > 4.0) and np.max(np.abs(rand)) < 2.0, (prog, rand)
     # the command itself: the gait's regression coefficient in the actions is the mode's sign (~0.8 x it: one
     # action in five is uniform), so a policy that ignores the mode fails here even if the env's sign is right
-    joints, starts = ant_streams._joint_index(env.mj_model), np.r_[0, np.flatnonzero(d["end"])[:-1] + 1]
+    joints, starts = ant_streams.joint_index(env.mj_model), np.r_[0, np.flatnonzero(d["end"])[:-1] + 1]
     for ep, (a, b) in enumerate(zip(starts, np.flatnonzero(d["end"]) + 1, strict=True)):
         g = np.stack([ant_streams.gait_action(d["obs"][i], d["goal"][ep], i - a, joints) for i in range(a, b)])
         coef = np.sum(g * d["action"][a:b]) / np.sum(g * g)

@@ -71,7 +71,7 @@ def mode_models(env: AntReacher, modes: str) -> list[tuple[mujoco.MjModel, np.nd
     return out
 
 
-def _start(env: AntReacher, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+def episode_start(env: AntReacher, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """(goal, start qpos) of one episode, as `AntReacher.reset` with the goal drawn first."""
     goal = rng.uniform(np.asarray(env.end_goal_space.low), np.asarray(env.end_goal_space.high))
     xy = rng.uniform(-START_RANGE, START_RANGE, 2)
@@ -80,7 +80,8 @@ def _start(env: AntReacher, rng: np.random.Generator) -> tuple[np.ndarray, np.nd
     return goal, np.r_[xy, INIT_Z, INIT_QUAT, INIT_JOINTS]
 
 
-def _hits(env: AntReacher, next_obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
+def goal_hits(env: AntReacher, next_obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
+    """Whether each next observation's torso (x, y, z) is within the end-goal thresholds of `goal`."""
     return np.all(np.abs(next_obs[..., :3] - goal) <= np.asarray(env.end_goal_thresholds), axis=-1)
 
 
@@ -99,7 +100,7 @@ def _random_episode(env, model, data, sign, qpos0, goal, rng) -> tuple[np.ndarra
     states, _ = mujoco.rollout.rollout(model, data, state0[None], ctrl)
     # FULLPHYSICS state = time, qpos, qvel, ...: the state after each action's last physics step
     nxt = states[0, fs - 1 :: fs, 1 : 1 + N_QPOS + N_QVEL].astype(np.float32)
-    hit = np.flatnonzero(_hits(env, nxt, goal))
+    hit = np.flatnonzero(goal_hits(env, nxt, goal))
     n = T if hit.size == 0 else int(hit[0]) + 1
     if n < T:  # the loop would have drawn only n actions
         rng.bit_generator.state = before
@@ -108,7 +109,7 @@ def _random_episode(env, model, data, sign, qpos0, goal, rng) -> tuple[np.ndarra
     return np.concatenate([obs0[None], nxt[: n - 1]]), act[:n], nxt[:n]
 
 
-def _joint_index(model: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def joint_index(model: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per actuator: its joint's qpos index, leg (0-3) and whether it is a hip."""
     jnt = model.actuator_trnid[:, 0]
     names = [model.joint(j).name for j in jnt]
@@ -138,9 +139,17 @@ def gait_action(obs: np.ndarray, goal: np.ndarray, t: int, joints: tuple) -> np.
     return np.clip(KP * (target - obs[qadr]), -1.0, 1.0)
 
 
-def _scripted_episode(env, model, data, sign, qpos0, goal, rng) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def scripted_episode(
+    env: AntReacher,
+    model: mujoco.MjModel,
+    data: mujoco.MjData,
+    sign: np.ndarray,
+    qpos0: np.ndarray,
+    goal: np.ndarray,
+    rng: np.random.Generator,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(obs, action, next_obs) of one scripted episode (a closed loop: step by step)."""
-    joints = _joint_index(model)
+    joints = joint_index(model)
     mujoco.mj_resetData(model, data)
     data.qpos[:] = qpos0
     mujoco.mj_forward(model, data)
@@ -158,7 +167,7 @@ def _scripted_episode(env, model, data, sign, qpos0, goal, rng) -> tuple[np.ndar
         o2 = np.r_[data.qpos, data.qvel]
         obs.append(o), act.append(a), nxt.append(o2)
         o = o2
-        if _hits(env, o2, goal):
+        if goal_hits(env, o2, goal):
             break
     return np.asarray(obs, np.float32), np.stack(act), np.asarray(nxt, np.float32)
 
@@ -169,14 +178,14 @@ def rollouts(
     """One seed's episodes, flat: obs, action, next_obs, end, mode (valid steps only), and each episode's goal."""
     if policy not in POLICIES:
         raise ValueError(f"ant stream policy '{policy}': allowed one of {list(POLICIES)}")
-    episode = _random_episode if policy == "random" else _scripted_episode
+    episode = _random_episode if policy == "random" else scripted_episode
     rng = np.random.default_rng(seed)
     models = mode_models(env, modes)
     datas = [mujoco.MjData(m) for m, _ in models]
     parts, goals = [], []
     for m in episode_modes:
         model, sign = models[int(m)]
-        goal, qpos0 = _start(env, rng)
+        goal, qpos0 = episode_start(env, rng)
         obs, act, nxt = episode(env, model, datas[int(m)], sign, qpos0, goal, rng)
         end = np.zeros(len(obs), bool)
         end[-1] = True  # a goal hit or the budget's last action

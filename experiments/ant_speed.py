@@ -83,17 +83,7 @@ def agent(physics: str, actions: int = 200) -> dict:
     """The cohac agent's training episode of `actions` actions at 1 run, no updates (`bench.bench_ant_collect`)."""
     from cohac_jax.bench import training as B
 
-    base = B.workload_config
-
-    def with_physics(name, runs, episodes, envs_per_run=1):
-        cfg = base(name, runs, episodes, envs_per_run)
-        return cfg.replace(env=cfg.env.replace(physics=physics))
-
-    B.workload_config = with_physics
-    try:
-        r = B.bench_ant_collect(1, actions)
-    finally:
-        B.workload_config = base
+    r = B.bench_ant_collect(1, actions, physics=physics)
     fs = make_env("ant_reacher", physics=physics).frame_skip
     return dict(
         ms_per_action=1e3 * fs / r["agent_physics_steps_per_s_total"],

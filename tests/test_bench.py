@@ -127,9 +127,34 @@ def test_cli_bench_runs_every_workload_at_a_tiny_size(tmp_path, workload):
 
     out = tmp_path / "bench.json"
     args = ["bench", "--workload", workload, "--runs", "1", "--episodes", "1", "--max-actions", "5", "--no-progress"]
-    res = CliRunner().invoke(app, [*args, "--json", str(out)])
+    # the ant at its fast physics: the thesis model's compile and steps cost minutes of CPU
+    physics = "fast" if workload == "ant" else "thesis"
+    res = CliRunner().invoke(app, [*args, "--physics", physics, "--json", str(out)])
     assert res.exit_code == 0, res.output
     (r, *extra) = json.loads(out.read_text())
     assert r["workload"] == workload and r["max_actions"] == 5 and r["steps_per_s_total"] > 0
     assert 0 <= r["update_share"] <= 1
+    assert (r["physics"], r["envs_per_run"], r["runs"]) == (physics, 1, 1) and "device" in r
+    # one stream: the per-stream and all-streams figures agree
+    assert 0 < r["ms_per_action"] == pytest.approx(r["ms_per_action_all_streams"])
+    assert r["ms_per_action_training"] > 0
     assert [x["workload"] for x in extra] == (["ant-step"] if workload == "ant" else [])
+    assert all(x["physics"] == physics and x["ours_ms_per_action"] > 0 for x in extra)
+
+
+@pytest.mark.parametrize(
+    "options, named",
+    [
+        (["--workload", "ant", "--physics", "quick"], "--physics"),
+        (["--workload", "thesis-pendulum", "--physics", "fast"], "--physics"),
+        (["--workload", "ant", "--episodes", "3", "--envs-per-run", "2"], "--envs-per-run"),
+        (["--workload", "ant", "--envs-per-run", "0"], "--envs-per-run"),
+    ],
+)
+def test_cli_bench_rejects_bad_physics_and_envs_per_run_before_compiling(options, named):
+    from typer.testing import CliRunner
+
+    from cohac_jax.cli.main import app
+
+    res = CliRunner().invoke(app, ["bench", *options, "--no-progress"])
+    assert res.exit_code == 2 and named in res.output

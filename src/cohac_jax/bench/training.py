@@ -4,7 +4,14 @@ Workloads:
   thesis-pendulum     3-level CoHAC, SPEC defaults, 2-mode pendulum
   reference-pendulum  the public PyTorch HAC port's pendulum example: 2 levels, H = 20, 2 x 64 networks,
                       100 updates of batch 100 per level per episode, gamma 0.95 (plain HAC)
-  ant                 Ant Reacher: our env step alone vs raw `mjx.step` of the same model (frame skip 15)
+  ant                 Ant Reacher (3-level CoHAC, the ant's HAC settings, 2 modes), `physics` "thesis" or "fast";
+                      the CLI also times our env step alone vs raw `mjx.step` of the same model
+
+`ms_per_action` (`bench_training`): wall time of the timed update-free chunk (env plus the agent acting: networks,
+detector, transitions stored, no updates) divided by the agent actions (primitive actions, one env step each) of
+one env stream, i.e. by the chunk's actions / (runs x envs_per_run): the streams step in lockstep, so this is the
+latency of one action as each stream sees it. `ms_per_action_all_streams` divides by all the chunk's actions
+(the inverse of the summed throughput); `ms_per_action_training` is `ms_per_action` of the chunk with its updates.
 
 Every figure is a steady-state timing of an already compiled program (compile time is reported
 apart); `update_share` comes from timing the same program with and without its updates, in the same
@@ -13,6 +20,7 @@ process, as a ratio.
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable
 from typing import Any
@@ -27,9 +35,14 @@ from cohac_jax.experiment import programs as protocol
 from cohac_jax.experiment.config import ExperimentConfig, ProtocolConfig
 
 WORKLOADS = ("thesis-pendulum", "reference-pendulum", "ant")
+# the env each workload runs: its `physics` is one of `envs.PHYSICS[env]`
+WORKLOAD_ENV = {"thesis-pendulum": "pendulum", "reference-pendulum": "pendulum", "ant": "ant_reacher"}
 
 
-def workload_config(name: str, runs: int, episodes: int, envs_per_run: int = 1) -> ExperimentConfig:
+def workload_config(
+    name: str, runs: int, episodes: int, envs_per_run: int = 1, physics: str = "thesis"
+) -> ExperimentConfig:
+    """The named workload's experiment: `runs` seeds, one training chunk of `episodes` episodes per run."""
     if name not in WORKLOADS:
         raise ValueError(f"bench: unknown workload '{name}'; allowed: {list(WORKLOADS)}")
     proto = ProtocolConfig(
@@ -45,19 +58,19 @@ def workload_config(name: str, runs: int, episodes: int, envs_per_run: int = 1) 
     if name == "thesis-pendulum":
         return ExperimentConfig(
             agent="cohac",
-            env=EnvConfig(modes="torque_sign", switch_every=switch),
+            env=EnvConfig(modes="torque_sign", switch_every=switch, physics=physics),
             protocol=proto,
             seeds=seeds,
             detector=DetectorConfig(max_modules=2, known_modes=2),
         )
     if name == "reference-pendulum":
         hac = HacConfig(levels=2, horizon=20, hidden=(64, 64), batch_size=100, updates_per_episode=100, gamma=0.95)
-        env = EnvConfig(modes="stationary", switch_every=switch)
+        env = EnvConfig(modes="stationary", switch_every=switch, physics=physics)
         return ExperimentConfig(agent="hac", env=env, hac=hac, protocol=proto, seeds=seeds)
     hac = HacConfig.for_env("ant_reacher", pretrain_episodes=0)
     return ExperimentConfig(
         agent="cohac",
-        env=EnvConfig(name="ant_reacher", modes="torque_sign", switch_every=switch),
+        env=EnvConfig(name="ant_reacher", modes="torque_sign", switch_every=switch, physics=physics),
         hac=hac,
         protocol=proto,
         seeds=seeds,
@@ -73,6 +86,10 @@ def _device() -> str:
 def _peak_memory() -> int | None:
     stats = jax.devices()[0].memory_stats() if hasattr(jax.devices()[0], "memory_stats") else None
     return int(stats["peak_bytes_in_use"]) if stats and "peak_bytes_in_use" in stats else None
+
+
+def _load() -> float:
+    return os.getloadavg()[0]
 
 
 def _time_chunk(cfg: ExperimentConfig) -> tuple[float, float, int, int]:
@@ -99,18 +116,22 @@ def bench_training(
     max_actions: int | None = None,
     update_share: bool = True,
     stage: Callable[[str], None] | None = None,
+    physics: str = "thesis",
 ) -> dict[str, Any]:
     """One timed chunk of `episodes` training episodes per run (`envs_per_run` of them side by side).
 
     `max_actions` shortens episodes (a CPU check of the ant); `update_share=False` skips the second,
-    update-free compile and timing. `stage(what)` is called as each of the two timings starts (progress)."""
-    cfg = workload_config(name, runs, episodes, envs_per_run)
+    update-free compile and timing (then `ms_per_action`, which it gives, is None). `stage(what)` is called as
+    each of the two timings starts (progress). The load average (1 min) is recorded before and after."""
+    cfg = workload_config(name, runs, episodes, envs_per_run, physics)
     if max_actions is not None:
         cfg = cfg.replace(env=cfg.env.replace(max_actions=max_actions))
+    load0 = _load()
     if stage is not None:
         stage(f"runs {runs}: compile and time a chunk")
     compile_s, secs, steps, eps = _time_chunk(cfg)
-    share = None
+    streams = runs * envs_per_run
+    share = ms_per_action = ms_all = None
     if update_share:
         if stage is not None:
             stage(f"runs {runs}: the same without updates")
@@ -118,13 +139,20 @@ def bench_training(
         _, secs0, steps0, _ = _time_chunk(no_upd)
         # the no-update variant may run episodes of other lengths: compare time per primitive step
         share = max(0.0, 1.0 - (secs0 / max(steps0, 1)) / (secs / max(steps, 1)))
+        ms_per_action = 1e3 * secs0 * streams / max(steps0, 1)
+        ms_all = 1e3 * secs0 / max(steps0, 1)
     return {
         "workload": name,
+        "physics": cfg.env.physics,
         "runs": runs,
         "episodes": episodes,
         "envs_per_run": envs_per_run,
         "max_actions": cfg.env.max_actions,
         "device": _device(),
+        "ms_per_action": ms_per_action,
+        "ms_per_action_all_streams": ms_all,
+        "ms_per_action_training": 1e3 * secs * streams / max(steps, 1),
+        "load_avg_1min": [load0, _load()],
         "steps_per_s_per_run": steps / secs / runs,
         "steps_per_s_total": steps / secs,
         "episodes_per_s": eps / secs,
@@ -135,14 +163,15 @@ def bench_training(
     }
 
 
-def bench_ant_step(runs: int, actions: int = 5) -> dict[str, Any]:
-    """Our ant env step (frame skip, mode sign, clipping) vs raw `mjx.step` x frame skip, same model."""
+def bench_ant_step(runs: int, actions: int = 5, physics: str = "thesis") -> dict[str, Any]:
+    """Our ant env step (frame skip, mode sign, clipping) vs raw `mjx.step` x frame skip, same model, `runs` envs
+    side by side; each action is its own jitted call (host dispatch included)."""
     from mujoco import mjx
 
     from cohac_jax.envs import make_env
     from cohac_jax.envs.base import mode_params
 
-    env = make_env("ant_reacher")
+    env = make_env("ant_reacher", physics=physics)
     params = jax.vmap(lambda m: mode_params(env.mode_table("torque_sign"), m))(jnp.zeros((runs,), jnp.int32))
     goals = jnp.zeros((runs, 3))
     keys = jax.random.split(jax.random.PRNGKey(0), runs)
@@ -156,7 +185,7 @@ def bench_ant_step(runs: int, actions: int = 5) -> dict[str, Any]:
         return jax.lax.fori_loop(0, env.frame_skip, lambda _, x: mjx.step(model, x), d)
 
     raw = jax.jit(jax.vmap(raw_one))
-    out = {"workload": "ant-step", "runs": runs, "device": _device()}
+    out = {"workload": "ant-step", "physics": physics, "runs": runs, "device": _device()}
     for label, fn, args in (("ours", ours, (params, states, a)), ("raw_mjx", raw, (states, a))):
         t = time.perf_counter()
         s = fn(*args)
@@ -166,12 +195,14 @@ def bench_ant_step(runs: int, actions: int = 5) -> dict[str, Any]:
         for _ in range(actions):
             s = fn(*args)
         jax.block_until_ready(s)
-        out[f"{label}_physics_steps_per_s_total"] = actions * env.frame_skip * runs / (time.perf_counter() - t)
+        secs = time.perf_counter() - t
+        out[f"{label}_physics_steps_per_s_total"] = actions * env.frame_skip * runs / secs
+        out[f"{label}_ms_per_action"] = 1e3 * secs / actions
     out["ours_vs_raw"] = out["ours_physics_steps_per_s_total"] / out["raw_mjx_physics_steps_per_s_total"]
     return out
 
 
-def bench_ant_collect(runs: int, actions: int = 10) -> dict[str, Any]:
+def bench_ant_collect(runs: int, actions: int = 10, physics: str = "thesis") -> dict[str, Any]:
     """The cohac agent acting on the ant (networks + detector scoring + env, one training episode of `actions`
     primitive actions per run, no updates) vs raw `mjx.step` x frame skip of the same model and run count.
 
@@ -182,7 +213,7 @@ def bench_ant_collect(runs: int, actions: int = 10) -> dict[str, Any]:
     from cohac_jax.envs.base import mode_params
     from cohac_jax.hac import acting
 
-    cfg = workload_config("ant", runs, 1)
+    cfg = workload_config("ant", runs, 1, physics=physics)
     cfg = cfg.replace(env=cfg.env.replace(max_actions=actions), hac=cfg.hac.replace(buffer_episodes=1, batch_size=8))
     agent = protocol.build_agent(cfg)
     env = agent.hac.env
@@ -208,7 +239,7 @@ def bench_ant_collect(runs: int, actions: int = 10) -> dict[str, Any]:
 
         return jax.vmap(one)(d)
 
-    out = {"workload": "ant-collect", "runs": runs, "actions": actions, "device": _device()}
+    out = {"workload": "ant-collect", "physics": physics, "runs": runs, "actions": actions, "device": _device()}
     for label, fn, args in (("agent", act, (state, keys)), ("raw_mjx", raw, (keys,))):
         t = time.perf_counter()
         jax.block_until_ready(fn(*args))
@@ -248,14 +279,15 @@ def bench_test_phase(runs: int, per_mode: int, agent: str = "cohac") -> dict[str
     return out
 
 
-def bench_mujoco_c(seconds: float = 3.0) -> dict[str, Any]:
+def bench_mujoco_c(seconds: float = 3.0, physics: str = "thesis") -> dict[str, Any]:
     """MuJoCo's C simulator stepping the same ant reacher model on one CPU thread: the reference that a single
     MJX env's latency is compared with."""
     import mujoco
 
     from cohac_jax.envs import make_env
 
-    model = make_env("ant_reacher").mj_model
+    env = make_env("ant_reacher", physics=physics)
+    model = env.mj_model
     data = mujoco.MjData(model)
     data.ctrl[:] = 0.5  # a pushing ant, so contacts are solved
     n, t = 0, time.perf_counter()
@@ -263,7 +295,14 @@ def bench_mujoco_c(seconds: float = 3.0) -> dict[str, Any]:
         for _ in range(1000):
             mujoco.mj_step(model, data)
         n += 1000
-    return {"workload": "mujoco-c", "physics_steps_per_s": n / (time.perf_counter() - t), "device": "cpu:1 thread"}
+    rate = n / (time.perf_counter() - t)
+    return {
+        "workload": "mujoco-c",
+        "physics": physics,
+        "physics_steps_per_s": rate,
+        "ms_per_action": 1e3 * env.frame_skip / rate,
+        "device": "cpu:1 thread",
+    }
 
 
 def bench_update_roofline(name: str = "reference-pendulum", n: int = 200) -> dict[str, Any]:

@@ -36,6 +36,22 @@ def test_config_field():
     assert fingerprint({"env": {**d, "physics": "fast"}}) != fingerprint({"env": old})
 
 
+@pytest.mark.parametrize("name", ["fig5_4", "fig5_8"])
+def test_the_ants_cpu_presets_differ_from_the_thesis_only_as_their_comment_says(name):
+    from cohac_jax.experiment import presets
+    from cohac_jax.grid import cpu_sweep
+
+    thesis, cpu = dict(presets.get(name).runs), dict(presets.get(f"{name}-cpu").runs)
+    assert set(cpu) == set(thesis)
+    for label, cfg in cpu.items():
+        t = thesis[label]
+        assert cfg.env == t.env.replace(physics="fast") and cfg.seeds == t.seeds and cfg.detector == t.detector
+        assert cfg.hac == t.hac.replace(hidden=(64, 64), batch_size=256)
+        assert cfg.protocol == t.protocol.replace(test_episodes_per_mode=50, chunk_episodes=25)
+    # a run of days: trained on its own, not in the pendulum's CPU grid
+    assert f"{name}-cpu" not in cpu_sweep.cpu_presets()
+
+
 def test_fast_keeps_the_task(envs):
     thesis, fast = envs
     a, b = thesis.mj_model, fast.mj_model

@@ -1,4 +1,7 @@
-"""The CPU-size grid: every `-cpu` preset's agents, each distinct run trained once, resumable.
+"""The CPU-size grid: every pendulum `-cpu` preset's agents, each distinct run trained once, resumable.
+
+The ant's `-cpu` presets (fig5_4-cpu) stay out of the grid: one of their runs costs days on a CPU, so each is
+trained on its own (`cohac train --preset fig5_4-cpu --resume`).
 
 Presets share agents (fig5_3's cohac is fig5_6's, fig5_12's `cohac_linear`, fig5_13's and beyond's cohac), so
 the unit of work is a *job*: one distinct run config with the (preset, label) pairs that use it. A job trains
@@ -71,9 +74,13 @@ def _figure_order(name: str) -> tuple:
 
 
 def cpu_presets() -> list[str]:
+    """The grid's presets: the `-cpu` presets whose every run is on the pendulum, in figure order."""
     from cohac_jax.experiment import presets
 
-    return sorted((n for n in presets.names() if n.endswith(SUFFIX)), key=_figure_order)
+    def on_the_pendulum(name: str) -> bool:
+        return all(cfg.env.name == "pendulum" for _, cfg in presets.get(name).runs)
+
+    return sorted((n for n in presets.names() if n.endswith(SUFFIX) and on_the_pendulum(n)), key=_figure_order)
 
 
 def make_jobs(names: list[str] | None = None) -> list[Job]:

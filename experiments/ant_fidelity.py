@@ -2,7 +2,10 @@
 docs/results/ant_fidelity.json and prints a markdown summary.
 
     PYTHONPATH=src python experiments/ant_fidelity.py [--episodes=100] [--random_episodes=100] [--state_episodes=10]
-        [--state_actions=200] [--out=docs/results/ant_fidelity.json]
+        [--state_actions=200] [--out=docs/results/ant_fidelity.json] [--fast=timestep:0.012,frame_skip:25]
+
+`--fast` evaluates a candidate: `PHYSICS["fast"]` with these fields changed, in this process only (the JSON's
+`fast_settings` records what ran).
 
 The thesis model runs in MuJoCo's C engine (float64; its MJX copy costs ~60 ms per action on a CPU and differs from
 it only in the friction pyramid's frame, tests/test_ant.py); the fast model runs as the env runs it, in MJX
@@ -47,6 +50,10 @@ N_STATE_EP = int(args.get("state_episodes", 10))
 STATE_T = int(args.get("state_actions", 200))
 OUT = args.get("out", "docs/results/ant_fidelity.json")
 MODES = (0, 1)
+if args.get("fast"):
+    changes = dict(kv.split(":", 1) for kv in args["fast"].split(","))
+    base = PHYSICS["fast"]
+    PHYSICS["fast"] = dataclasses.replace(base, **{k: type(getattr(base, k))(v) for k, v in changes.items()})
 
 THESIS = make_env("ant_reacher", physics="thesis")
 FAST = make_env("ant_reacher", physics="fast")

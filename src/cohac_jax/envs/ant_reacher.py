@@ -23,16 +23,17 @@ cone removes it but makes MJX about 4x slower and compile about 5x longer on a C
 Physics (`PHYSICS`, `EnvConfig.physics`). "thesis" is the model above. "fast" keeps the task (bodies, masses,
 joints, gear, the walls' inner faces, goal spaces, 0.3 s per action) and simulates it more cheaply, each setting
 chosen by measurement (experiments/ant_fidelity.py, docs/results/ant_fidelity.md):
-  - semi-implicit Euler (eulerdamp off) at 0.015 s x 20 substeps, the contact / joint-limit solref time constant
+  - semi-implicit Euler (eulerdamp off) at 0.012 s x 25 substeps, the contact / joint-limit solref time constant
     set to 0.04 s: the thesis's effective softness (MuJoCo's refsafe raises its default 0.02 to 2 x 0.02 s); at the
     thesis's 0.02 s Euler moves the torso ~18% off the RK4 model per action and its trot reaches 8-10 points
-    fewer goals, at 0.01 s with the default solref the contacts get stiffer than the thesis's;
+    fewer goals, at 0.015 s x 20 ~16% in MJX (over the 15% target), at 0.012 s ~13%; at 0.01 s with the default
+    solref the contacts get stiffer than the thesis's;
   - Newton 3 iterations, line search 4 (1 iteration: ~39% off per action; 3 is within 1 point of converged);
   - only the torso and the 4 ankle capsules touch the floor and the walls (with RK4 this alone changes nothing
     measurable: 0.0% per action), the walls are planes at the boxes' inner faces, and MJX keeps the 8 deepest
     contacts (`max_contact_points`; at most 4 are ever active on thesis trajectories).
 
-Task. obs = qpos (15) ++ qvel (14). One action = `frame_skip` (thesis 15, fast 20) `mjx.step` calls (0.3 s).
+Task. obs = qpos (15) ++ qvel (14). One action = `frame_skip` (thesis 15, fast 25) `mjx.step` calls (0.3 s).
 End goal = torso (x, y, z); subgoal = [x, y, min(z, 1), clip(vx, +-3), clip(vy, +-3)]. Test end goals are drawn
 from the training goal space, as in HAC's ant reacher (its `goal_space_test` equals `goal_space_train`).
 Modes (a `ModeTable`): `torque_sign` and `leg_sign` multiply the action by a per-motor sign; with symmetric
@@ -122,8 +123,8 @@ PHYSICS: dict[str, Physics] = {
     # chosen by measurement, docs/results/ant_fidelity.md (experiments/ant_fidelity.py)
     "fast": Physics(
         integrator="euler",
-        timestep=0.015,
-        frame_skip=20,
+        timestep=0.012,
+        frame_skip=25,
         iterations=3,
         ls_iterations=4,
         timeconst=0.04,

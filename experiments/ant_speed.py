@@ -1,10 +1,11 @@
 """Milliseconds per agent action (0.3 s of simulated time) of the ant reacher at one run, `physics="thesis"` vs
 `"fast"`: the env's own `step` under MJX (jit of a vmap over 1 run, this process's JAX backend), MuJoCo's C
 `mj_step` on one thread (the reference), and optionally the cohac agent acting in its training episode (networks,
-detector and env; `bench.bench_ant_collect`). Writes docs/results/ant_speed.json.
+detector and env; `bench.bench_ant_collect`). Writes runs/ant_speed.json; docs/results/ant_speed.json keeps an earlier
+run of it as `earlier_env_only` beside the `cohac bench --workload ant --physics P` records that replaced it.
 
     PYTHONPATH=src python experiments/ant_speed.py [--actions=200] [--physics=thesis,fast] [--agent=fast]
-        [--out=docs/results/ant_speed.json]
+        [--out=runs/ant_speed.json]
 
 Times are medians of per-action wall times after a warm-up (a shared machine: the median resists other jobs)."""
 
@@ -26,7 +27,7 @@ from cohac_jax.envs import make_env, mode_params
 
 args = dict(a[2:].split("=", 1) if "=" in a else (a[2:], "1") for a in sys.argv[1:])
 A = int(args.get("actions", 200))
-OUT = args.get("out", "docs/results/ant_speed.json")
+OUT = args.get("out", "runs/ant_speed.json")
 PHYS = args.get("physics", "thesis,fast").split(",")
 
 

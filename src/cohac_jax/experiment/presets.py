@@ -4,7 +4,8 @@ A preset names the agents (or labelled variants) it compares and the config sect
 its `[smoke]` table holds the overrides of its tiny variant, listed as `<name>-smoke` (a smoke variant trains
 in at most 3 minutes on a 2-core CPU, `docs/results/smoke_presets.json`; a preset whose tiny variant takes longer
 names it `[tiny]`, listed as `<name>-tiny` instead), and its optional `[cpu]` table those of its CPU-size variant
-(the thesis protocol with a smaller agent), listed as `<name>-cpu`. Keys are checked strictly: an unknown key is an error that names it and lists the allowed ones.
+(the thesis protocol with a smaller agent), listed as `<name>-cpu`. Keys are checked strictly: an unknown key
+is an error that names it and lists the allowed ones.
 
     figure = "5.3"
     title = "Pendulum, 2 modes: CoHAC vs baselines"
@@ -118,7 +119,7 @@ def from_dict(name: str, d: dict, smoke: bool = False, variant: str | None = Non
         if variant != "smoke" and variant not in d:
             raise ConfigError(f"preset '{name}' has no [{variant}] table")
         if variant == "smoke" and "tiny" in d:
-            raise ConfigError(f"preset '{name}': its tiny variant trains for minutes, so it is '{name}-tiny', not -smoke")
+            raise ConfigError(f"preset '{name}': its tiny variant trains for minutes: it is '{name}-tiny', not -smoke")
         s = d.get(variant, {})
         _check_keys(f"preset '{name}' [{variant}]", s, SMOKE_KEYS)
         d = _merge(d, s)
@@ -175,7 +176,7 @@ def _has_table(path: Path, table: str) -> bool:
 
 
 def names() -> list[str]:
-    """Every preset name: each figure's preset, its '-smoke' (or '-tiny') variant and its '-cpu' variant where it has one."""
+    """Every preset name: each figure's preset, its '-smoke' (or '-tiny') variant, its '-cpu' variant if any."""
     files = sorted(preset_dir().glob("*.toml"))
     return [
         n

@@ -123,7 +123,7 @@ def chunk_walls(run_dir: str) -> dict[int, dict]:
 
 
 def job_status(job: Job, out: str) -> dict:
-    """Episodes done, wall time so far (summed over sessions) and the projected total for the whole job."""
+    """Episodes done, wall time so far (summed over its resumed runs) and the projected total for the whole job."""
     d = os.path.join(out, "agents", job.dirname)
     walls = chunk_walls(d)
     chunks = plan(job.cfg.protocol)

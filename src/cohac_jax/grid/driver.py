@@ -132,7 +132,7 @@ def run_grid(
     states = [JobState(j, out) for j in jobs]
     for s in states:
         if resume:
-            s.poll()  # earlier sessions' chunks count as done
+            s.poll()  # the chunks of earlier runs of this grid count as done
     deadline = t0 + budget_s - reserve_s if budget_s else None
     n = 1 if procs is None else min(procs, len(jobs))
     env, workers = _worker_env(), []

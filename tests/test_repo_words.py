@@ -11,9 +11,14 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-# sittings ("session 7"), people and roles, checkout paths, branches and tickets, and names carrying a sitting ("_s9")
+# sittings (the word for one followed by its number), people and roles, checkout paths, branches and tickets, and
+# names carrying a sitting; the words are split so that this file does not match its own pattern
 PATTERN = (
-    r"\bsessions?[ -][0-9]|\bengineer|the lead\b|worktree|/wor[k]/|branch .?s[0-9]|\bissues? [0-9]"
+    r"\bsess"
+    r"ions?[ -][0-9]|\bengin"
+    r"eer|the le"
+    r"ad\b|work"
+    r"tree|/wor[k]/|branch .?s[0-9]|\bissues? [0-9]"
     r"|_s[0-9]+[a-z]?\b"
 )
 

@@ -195,6 +195,8 @@ def test_batch_runs_are_independent_and_deterministic():
         ("subgoal_test_prob", -0.1),
         ("batch_size", 0),
         ("double_q", "yes"),
+        ("lr_decay_updates", -1),
+        ("lr_final", 1.5),
     ],
 )
 def test_bad_hac_config_is_rejected(field, value):
@@ -250,3 +252,39 @@ def test_short_training_makes_the_bottom_level_reach_nearby_subgoals_more_often(
     for i in range(2):
         before, after = float(reach_rate(first(init, i))), float(reach_rate(first(trained, i)))
         assert after >= before + 0.05, (i, before, after)
+
+
+def test_learning_rate_decay_scales_each_modules_step_by_its_own_update_count():
+    """hac.lr_decay_updates: a module's step at update count c uses lr x max(1 - c / decay, lr_final), so an
+    update past the decay equals an undecayed update at lr x lr_final, and one before it at its fraction."""
+    from cohac_jax.hac.ddpg import DdpgHyper, LevelNets, Transition
+
+    kw = dict(obs_dim=3, goal_dim=2, action_dim=1, half_range=(2.0,), offset=(0.0,), hidden=(8,), q_bound=5.0)
+    plain, decayed = LevelNets(**kw), LevelNets(**kw, lr_decay_updates=10, lr_final=0.25)
+    ks = jax.random.split(jax.random.PRNGKey(0), 6)
+    b = 16
+    batch = Transition(
+        obs=jax.random.normal(ks[0], (b, 3)),
+        action=jax.random.normal(ks[1], (b, 1)),
+        reward=-jnp.ones(b),
+        next_obs=jax.random.normal(ks[2], (b, 3)),
+        goal=jax.random.normal(ks[3], (b, 2)),
+        terminal=jnp.zeros(b),
+    )
+    ac = plain.init(ks[4])
+    hp = DdpgHyper.of(1e-3, 2e-3, 0.95, 0.05)
+    for count, scale in ((0, 1.0), (4, 0.6), (10, 0.25), (50, 0.25)):
+        at = ac.replace(
+            actor_opt=ac.actor_opt._replace(count=jnp.asarray(count, jnp.int32)),
+            critic_opt=ac.critic_opt._replace(count=jnp.asarray(count, jnp.int32)),
+        )
+        got, _ = decayed.update(at, batch, hp)
+        want, _ = plain.update(at, batch, DdpgHyper.of(1e-3 * scale, 2e-3 * scale, 0.95, 0.05))
+        for g, w in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want), strict=True):
+            np.testing.assert_allclose(np.asarray(g), np.asarray(w), rtol=1e-6, atol=1e-9)
+    # past the decay the plain rates step elsewhere: the comparison above tells a decayed step from a plain one
+    full, _ = plain.update(at, batch, hp)
+    assert not all(
+        np.allclose(np.asarray(f), np.asarray(g))
+        for f, g in zip(jax.tree_util.tree_leaves(full.actor), jax.tree_util.tree_leaves(got.actor), strict=True)
+    )

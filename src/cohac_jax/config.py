@@ -150,6 +150,10 @@ class HacConfig(_Base):
     # measured default (`hac.structure.MATMUL_DEFAULTS`, docs/performance.md)
     matmul_precision: str | None = None
     steps_per_iteration: int = 1  # primitive steps per iteration of the episode's loop (amortises its predicate)
+    # learning rates decay linearly, by each module's own update count, to lr_final x their value over this many
+    # updates, then stay there (0: constant rates, as in HAC)
+    lr_decay_updates: int = 0
+    lr_final: float = 0.1
 
     def __post_init__(self) -> None:
         if isinstance(self.hidden, list):
@@ -173,6 +177,8 @@ class HacConfig(_Base):
         if self.matmul_precision is not None:
             _choice(self, "matmul_precision", MATMUL_PRECISIONS)
         _int(self, "steps_per_iteration", 1, 64)
+        _int(self, "lr_decay_updates", 0)
+        _float(self, "lr_final", 0.0, 1.0)
         for name in ("target_networks", "double_q"):
             if not isinstance(getattr(self, name), bool):
                 _fail("HacConfig", name, getattr(self, name), "True or False")

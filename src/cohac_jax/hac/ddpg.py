@@ -88,6 +88,8 @@ class LevelNets:
     q_bound: float | None  # H for HAC levels: Q and targets live in [-H, 0]
     n_critics: int = 1
     target_networks: bool = False
+    lr_decay_updates: int = 0  # 0: constant learning rates
+    lr_final: float = 0.1
 
     @property
     def actor(self) -> Actor:
@@ -162,6 +164,10 @@ class LevelNets:
         (the identity for trees), `ravel` a gradient tree into the held form. Adam and the step act on the held
         form (one op per vector when raveled); the losses and gradients on the trees."""
         step = lambda p, d, lr: jax.tree_util.tree_map(lambda x, u: x - lr * u, p, d)
+        if self.lr_decay_updates:  # by this module's own update count (Adam's), so each module anneals on its own
+            frac = 1.0 - ac.critic_opt.count.astype(jnp.float32) / self.lr_decay_updates
+            scale = jnp.maximum(frac, self.lr_final)
+            hp = hp.replace(actor_lr=hp.actor_lr * scale, critic_lr=hp.critic_lr * scale)
         tree = ac.replace(actor=actor_view(ac.actor), critic=critic_view(ac.critic))
         y = self.td_target(tree, batch, hp.gamma)
         c_loss, c_grad = jax.value_and_grad(self.critic_loss)(tree.critic, batch, y)

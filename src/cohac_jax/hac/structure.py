@@ -97,6 +97,8 @@ def build(
             q_bound=None if dense_flat else float(H),
             n_critics=2 if cfg.double_q else 1,
             target_networks=cfg.target_networks,
+            lr_decay_updates=cfg.lr_decay_updates,
+            lr_final=cfg.lr_final,
         )
         thresholds = env.end_goal_thresholds if top else env.subgoal_thresholds
         # a training call of level i makes at most H attempts, and is called at most H^(L-1-i) times

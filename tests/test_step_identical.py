@@ -49,7 +49,16 @@ def tiny(agent: str, **hac) -> ExperimentConfig:
             buffer_episodes=2,
             **hac,
         ),
-        detector=DetectorConfig(max_modules=2, known_modes=2, window=15, batch_size=10, warmup_windows=1),
+        # the detector the digests were recorded with (the thesis's; the library's default changed after them)
+        detector=DetectorConfig(
+            max_modules=2,
+            known_modes=2,
+            window=15,
+            batch_size=10,
+            warmup_windows=1,
+            spawn_test="thesis",
+            close_at_episode_end=False,
+        ),
         protocol=ProtocolConfig(episodes=4, test_every=4, test_episodes_per_mode=2, chunk_episodes=4),
         seeds=(0, 1),
     )

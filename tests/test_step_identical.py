@@ -7,9 +7,12 @@ several agents, every leaf of the final training state and of the training and t
 
 An extra check, where it applies: `tests/data/step_digests.json` holds a digest of every leaf of the same tiny
 runs, written by this file at the commit named in it, before the acting loop's speed changes (batched random
-draws, packed episode rows, unrolled pendulum substeps, several steps per loop iteration), on a CPU whose
-instruction-set level the JSON names (`isa`). It runs only where this host compiles for that level (the
-host's features and any `--xla_cpu_max_isa` cap in XLA_FLAGS); elsewhere it is skipped and says why.
+draws, packed episode rows, unrolled pendulum substeps, several steps per loop iteration), on the CPU it names:
+model (`cpu_id`: vendor, family, model) and instruction-set level (`isa`). It runs only on that CPU model
+compiling for that level (the host's features and any `--xla_cpu_max_isa` cap in XLA_FLAGS); elsewhere it is
+skipped and says why. The level alone is not enough: XLA tunes its code to the host's model, and on an AMD EPYC
+with AVX-512 the recorded commit's own src gives 15 of 135 (hac) and 9 of 129 (cohac) leaves other than the
+recording Intel Xeon's, and the same leaves as today's src there (2026-12-24).
 `python tests/test_step_identical.py --write --at COMMIT` rewrites it from that commit's `src` (git archive) on
 this host. A change that alters the math on purpose regenerates it and says why.
 """
@@ -117,6 +120,27 @@ def host_isa(flags: set[str] | None = None, xla_flags: str | None = None) -> str
     return names[level] if level >= 0 else "unknown"
 
 
+def cpu_id(cpuinfo: str | None = None) -> str:
+    """ "vendor/family/model" of the first CPU of /proc/cpuinfo (`cpuinfo`: its text, the host's when None)."""
+    if cpuinfo is None:
+        try:
+            with open("/proc/cpuinfo") as f:
+                cpuinfo = f.read()
+        except OSError:
+            cpuinfo = ""
+    fields: dict[str, str] = {}
+    for ln in cpuinfo.splitlines():
+        k, _, v = ln.partition(":")
+        fields.setdefault(k.strip(), v.strip())
+    return "/".join(fields.get(k, "?") for k in ("vendor_id", "cpu family", "model"))
+
+
+def test_cpu_id_names_vendor_family_and_model():
+    text = "processor\t: 0\nvendor_id\t: GenuineIntel\ncpu family\t: 6\nmodel\t\t: 167\nmodel name\t: Xeon\n"
+    assert cpu_id(text + text.replace("167", "85")) == "GenuineIntel/6/167"  # the first CPU's
+    assert cpu_id("") == "?/?/?"
+
+
 def test_host_isa_reads_features_and_the_xla_cap():
     assert host_isa({"sse4_2", "avx", "avx2", "fma", "avx512f"}, "") == "AVX512"
     assert host_isa({"sse4_2", "avx", "avx2", "fma"}, "") == "AVX2"
@@ -141,10 +165,11 @@ def test_training_and_testing_are_bit_identical_to_the_recorded_digests(agent, s
         record = json.load(f)
     if record["jax"] != jax.__version__:
         pytest.skip(f"the digests were recorded with jax {record['jax']}, this is {jax.__version__}: another compiler")
-    if host_isa() != record["isa"]:
+    if (cpu_id(), host_isa()) != (record["cpu_id"], record["isa"]):
         pytest.skip(
-            f"the digests were recorded compiling for {record['isa']} ({record['cpu']}); this host compiles for "
-            f"{host_isa()}: bits differ across instruction sets (the in-process checks above still ran)"
+            f"the digests were recorded on {record['cpu_id']} ({record['cpu']}) compiling for {record['isa']}; this "
+            f"host is {cpu_id()} compiling for {host_isa()}: XLA's CPU code, and so the bits, differ between CPU "
+            "models (the in-process checks above still ran)"
         )
     want = record["digests"][agent]
     got = digests(agent, steps_per_iteration=steps_per_iteration)
@@ -179,6 +204,7 @@ def _write(commit: str) -> None:
     out = {
         "commit": commit,
         "jax": jax.__version__,
+        "cpu_id": cpu_id(),
         "isa": host_isa(),
         "cpu": f"{cpu or platform.processor()} ({platform.machine()})",
         "digests": {a: digests(a) for a in AGENTS},

@@ -71,3 +71,21 @@ def test_load_trained_without_checkpoint_is_a_clear_error(smoke_run, tmp_path):
     shutil.copytree(os.path.join(smoke_run[0], "hac"), d, ignore=shutil.ignore_patterns("checkpoints"))
     with pytest.raises(CheckpointError, match="no checkpoint"):
         cohac_jax.load_trained(d)
+
+
+def test_the_effect_is_judged_per_seed_by_most_seeds():
+    """One weak seed of three does not flip the verdict (a mean over 3 seeds would); two do."""
+    import pandas as pd
+
+    from cohac_jax.experiment.main_job import effect_line
+
+    def table(per_seed):  # run -> (mode 0, mode 1) success in the last phase; an earlier phase to be ignored
+        rows = [dict(run=r, mode=m, phase=1, success=s) for r, ss in enumerate(per_seed) for m, s in enumerate(ss)]
+        rows += [dict(run=r, mode=m, phase=0, success=0.0) for r in range(len(per_seed)) for m in range(2)]
+        return pd.DataFrame(rows)
+
+    hac = table([(0.0, 0.9), (0.0, 0.0), (1.0, 0.4)])
+    one_weak = effect_line(table([(1.0, 0.95), (0.0, 1.0), (0.85, 0.8)]), hac)
+    assert one_weak == "  CoHAC >= 0.8 in every mode: yes (2 of 3 seeds); HAC <= 0.5 in some mode: yes (3 of 3 seeds)"
+    two_weak = effect_line(table([(1.0, 0.95), (0.0, 1.0), (0.85, 0.75)]), table([(1.0, 0.9), (0.6, 0.7), (1, 0)]))
+    assert two_weak == "  CoHAC >= 0.8 in every mode: no (1 of 3 seeds); HAC <= 0.5 in some mode: no (1 of 3 seeds)"

@@ -36,6 +36,21 @@ def final_success(tests) -> dict[int, tuple[float, float, int]]:
     return out
 
 
+def seed_success(tests):
+    """run x mode table of greedy test success in the last test phase."""
+    last = tests[tests["phase"] == tests["phase"].max()]
+    return last.pivot_table(index="run", columns="mode", values="success")
+
+
+def effect_line(cohac_tests, hac_tests) -> str:
+    """Whether a run shows the main job's effect, judged per seed in the last test phase: CoHAC >= 0.8 in every
+    mode, HAC <= 0.5 in some mode, each "yes" when more than half the seeds show it (with the counts)."""
+    cohac_ok = (seed_success(cohac_tests) >= 0.8).all(axis=1)
+    hac_low = (seed_success(hac_tests) <= 0.5).any(axis=1)
+    most = lambda ok: f"{'yes' if 2 * int(ok.sum()) > len(ok) else 'no'} ({int(ok.sum())} of {len(ok)} seeds)"
+    return f"  CoHAC >= 0.8 in every mode: {most(cohac_ok)}; HAC <= 0.5 in some mode: {most(hac_low)}"
+
+
 def detector_quality(train, windows, n_modes: int) -> dict[str, Any]:
     """Matched accuracy (per primitive step, mean over seeds) and switch delays (detector windows from each true
     mode change until the active module maps to the new mode; inf: never within the block)."""
@@ -62,8 +77,9 @@ def _fmt(mean: float, half: float) -> str:
 def verdict(run_dir: str) -> str:
     """Per agent and mode: final test success with its 95% t-interval over seeds; for agents with a detector,
     its matched accuracy and switch delays; then whether the run shows the effect (CoHAC >= 0.8 in every
-    mode, HAC <= 0.5 in some mode)."""
-    lines, finals = [], {}
+    mode, HAC <= 0.5 in some mode), judged per seed: yes when more than half the seeds show it. A mean over 3 seeds
+    is sunk by one weak seed, and about one CoHAC seed in seven is weak (docs/results/main_job_population.md)."""
+    lines, finals, tests = [], {}, {}
     for label, d in agent_dirs(run_dir).items():
         r = R.load(d)
         if not len(r["tests"]):
@@ -71,6 +87,7 @@ def verdict(run_dir: str) -> str:
             continue
         n_modes = int(r["tests"]["mode"].max() + 1)
         fs = finals[label] = final_success(r["tests"])
+        tests[label] = r["tests"]
         after = int(r["tests"]["after_episodes"].max())
         cells = "   ".join(f"mode {m}: {_fmt(mu, h)}" for m, (mu, h, _) in fs.items())
         seeds = next(iter(fs.values()))[2]
@@ -86,12 +103,7 @@ def verdict(run_dir: str) -> str:
     head = "Verdict: greedy test success in the last test phase, mean +- 95% t-interval over seeds"
     out = [head, *lines]
     if "cohac" in finals and "hac" in finals:
-        cohac_ok = all(mu >= 0.8 for mu, _, _ in finals["cohac"].values())
-        hac_low = [m for m, (mu, _, _) in finals["hac"].items() if mu <= 0.5]
-        out.append(
-            f"  CoHAC >= 0.8 in every mode: {'yes' if cohac_ok else 'no'}; HAC <= 0.5 in some mode: "
-            + (f"yes (mode {', '.join(map(str, hac_low))})" if hac_low else "no")
-        )
+        out.append(effect_line(tests["cohac"], tests["hac"]))
     return "\n".join(out)
 
 

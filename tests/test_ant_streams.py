@@ -110,3 +110,27 @@ def test_scripted_ant_stream_is_a_benchmark_stream(tmp_path):
     assert spec.key() != dataclasses.replace(spec, policy="random").key()
     assert spec.key() != "9ac248e128114dff"  # the earlier mode-blind gait ("trot-1"): its cache files are not reused
     assert sorted(np.load(tmp_path / f"{spec.key()}_0.npz").files) == ["action", "end", "mode", "next_obs", "obs"]
+
+
+def test_fast_physics_streams_step_the_fast_model(tmp_path):
+    """`physics="fast"` (`cohac detector-bench --physics fast`): the stream is the fast model stepped 25 times per
+    action, cached under its own key; the thesis model's keys stay as they were; a pendulum has no fast model."""
+    from cohac_jax.config import ConfigError
+
+    spec = StreamSpec("ant_reacher", "torque_sign", "scripted", switch_every=1, blocks=2, max_actions=3)
+    fast = dataclasses.replace(spec, physics="fast")
+    assert fast.key() != spec.key() and fast.name.endswith("(fast physics)")
+    s = make_stream(fast, [0], str(tmp_path))
+    env = make_env("ant_reacher", 3, physics="fast")
+    assert env.frame_skip == 25 and s.obs.shape == (1, 6, 29)
+    d = {k: v[0] for k, v in (("obs", s.obs), ("action", s.action), ("next_obs", s.next_obs))}
+    model = env.mj_model
+    data = mujoco.MjData(model)
+    data.qpos[:], data.qvel[:] = d["obs"][0, :15], d["obs"][0, 15:]
+    mujoco.mj_forward(model, data)
+    data.ctrl[:] = np.clip(d["action"][0], -1, 1)  # mode 0: the action as it is
+    for _ in range(env.frame_skip):
+        mujoco.mj_step(model, data)
+    np.testing.assert_allclose(np.r_[data.qpos, data.qvel], d["next_obs"][0], atol=1e-5)
+    with pytest.raises(ConfigError, match="physics"):
+        StreamSpec("pendulum", "torque_sign", "scripted", physics="fast")

@@ -182,6 +182,8 @@ def record(spec: StreamSpec, label: str, cfg: DetectorConfig, per_arm: dict[str,
     )
     if spec.mode_table is not None:
         rec["mode_table"] = {k: list(v) for k, v in spec.mode_table}
+    if spec.physics != "thesis":
+        rec["physics"] = spec.physics
     for arm, rows in per_arm.items():
         pre = "" if arm == "known" else "open_"
         rec[pre + "seeds"] = [r["seed"] for r in rows]
@@ -234,6 +236,10 @@ def run(
     return out
 
 
+def _stream_label(r: dict[str, Any]) -> str:
+    return f"{r['mode_set']}:{r['policy']}" + (f"@{r['physics']}" if "physics" in r else "")
+
+
 def table(records: list[dict[str, Any]]) -> str:
     """A plain-text table, one row per record."""
     head = (
@@ -245,7 +251,7 @@ def table(records: list[dict[str, Any]]) -> str:
         n = len(r["seeds"])
         o = "open_matched_accuracy" in r
         lines.append(
-            f"{r['mode_set'] + ':' + r['policy']:<34} {r['label']:<16} {r['matched_accuracy']:6.3f} "
+            f"{_stream_label(r):<34} {r['label']:<16} {r['matched_accuracy']:6.3f} "
             f"{r['min_matched_accuracy']:6.3f} {r['median_delay_windows']:5.1f} {r['max_delay_windows']:5.1f} "
             f"{len(r['premature_spawn_seeds']):>2}/{n:<2}{r['false_switches_per_1e5']:7.1f} | "
             + (

@@ -75,6 +75,7 @@ class StreamSpec:
     # a user's mode table (envs/mode_table.py), ((param, (one value per mode)), ...), in place of the named set
     # `modes` (then "custom"); hashable so a spec stays a value
     mode_table: tuple[tuple[str, tuple], ...] | None = None
+    physics: str = "thesis"  # how the env is simulated (`EnvConfig.physics`: the ant's "fast" model)
 
     def __post_init__(self) -> None:
         from cohac_jax.config import EnvConfig
@@ -95,8 +96,8 @@ class StreamSpec:
 
     def _env_fields(self) -> dict[str, Any]:
         if self.mode_table is None:
-            return dict(name=self.env, modes=self.modes)
-        return dict(name=self.env, mode_table=dict(self.mode_table))
+            return dict(name=self.env, modes=self.modes, physics=self.physics)
+        return dict(name=self.env, mode_table=dict(self.mode_table), physics=self.physics)
 
     @classmethod
     def parse(cls, text: str, policy_dir: str | None = None, **kw: Any) -> StreamSpec:
@@ -132,7 +133,8 @@ class StreamSpec:
 
     @property
     def name(self) -> str:
-        return f"{self.env}/{self.modes_label}:{self.policy}"
+        physics = "" if self.physics == "thesis" else f" ({self.physics} physics)"
+        return f"{self.env}/{self.modes_label}:{self.policy}{physics}"
 
     @property
     def n_modes(self) -> int:
@@ -154,6 +156,8 @@ class StreamSpec:
         d = dataclasses.asdict(self)
         if self.mode_table is None:
             d.pop("mode_table")  # the named sets' keys are as before mode tables existed
+        if self.physics == "thesis":
+            d.pop("physics")  # so are the thesis model's
         d.update(version=STREAM_VERSION, switch_every=self.episodes_per_block(), schedule=self.order)
         if self.env == "ant_reacher" and self.policy == "random":
             d["engine"] = "mujoco-c"  # `bench.ant_streams` (the pendulum's keys are unchanged)
@@ -357,14 +361,14 @@ def _generate(spec: StreamSpec, seeds: list[int]) -> list[dict[str, np.ndarray]]
     if spec.env == "ant_reacher" and spec.policy != "trained":  # MuJoCo's C engine: MJX is slow on a CPU
         from cohac_jax.bench import ant_streams
 
-        env = make_env(spec.env, spec.max_actions)
+        env = make_env(spec.env, spec.max_actions, spec.physics)
         for s, m in zip(seeds, modes, strict=True):
             d = ant_streams.rollouts(env, spec.mode_set, m, s, spec.policy)
             d.pop("goal")  # not a stream field (the cache files keep their keys)
             out.append(d)
         return out
     if spec.policy in ("random", "scripted"):
-        env = make_env(spec.env, spec.max_actions)
+        env = make_env(spec.env, spec.max_actions, spec.physics)
         table = env.mode_table(spec.mode_set)
         for s, m in zip(seeds, modes, strict=True):
             obs, a, o2, valid, _ = jax.device_get(

@@ -127,6 +127,9 @@ def detector_bench(
     policy: Annotated[str | None, typer.Option(help="results directory of a trained agent (policy 'trained')")] = None,
     switch_every: Annotated[int | None, typer.Option(help="episodes per mode block (default per policy)")] = None,
     blocks: Annotated[int, typer.Option(help="mode blocks per stream")] = 6,
+    physics: Annotated[
+        str, typer.Option(help="how the streams' env is simulated: thesis, or fast (the ant's fast model)")
+    ] = "thesis",
     arms: Annotated[str, typer.Option(help="known (modes known) and/or open (max 5 modules, unknown)")] = "known,open",
     cache: Annotated[str, typer.Option(help="stream cache directory")] = "runs/detector_bench",
     json_out: Annotated[str | None, typer.Option("--json", help="write the records (a JSON list) here")] = None,
@@ -139,7 +142,7 @@ def detector_bench(
 
     try:
         specs = [
-            bench_streams.StreamSpec.parse(s, policy, switch_every=switch_every, blocks=blocks)
+            bench_streams.StreamSpec.parse(s, policy, switch_every=switch_every, blocks=blocks, physics=physics)
             for s in (streams or list(B.DEFAULT_STREAMS))
         ]
         settings = dict(B.parse_setting(t) for t in (setting or ["defaults", "thesis"]))

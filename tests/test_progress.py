@@ -40,9 +40,12 @@ def test_rate_skips_the_compile_interval_and_projects_the_finish():
     assert r.per_s() == 1.0 and r.finish_t(50) == 50.0
     r.add(30, t=90.0, skip=True)  # the first test phase, with its compile: its time does not count
     assert r.per_s() == 1.0 and r.finish_t(50) == 110.0
-    now = time.time()
+    # a fixed noon, so the finish falls on the same day whenever the suite runs (a finish after midnight shows the date)
+    now = time.mktime((2026, 12, 24, 12, 0, 0, 0, 0, -1))
     parts = P.timing_parts(2.0, "ep", now + 105, now)
-    assert parts == ["2.0 ep/s", f"finish {time.strftime('%H:%M:%S', time.localtime(now + 105))} (in 1m45s)"]
+    assert parts == ["2.0 ep/s", "finish 12:01:45 (in 1m45s)"]
+    late = time.mktime((2026, 12, 24, 23, 59, 0, 0, 0, -1))
+    assert P.timing_parts(None, "ep", late + 105, late) == ["finish 2026-12-25 00:00 (in 1m45s)"]
     assert P.timing_parts(0.05, "trial", None, now) == ["3.0 trial/min"]
     assert [P.duration(s) for s in (12, 185, 7620)] == ["12s", "3m05s", "2h07m"]
 

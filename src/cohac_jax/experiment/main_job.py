@@ -79,14 +79,14 @@ def verdict(run_dir: str) -> str:
     its matched accuracy and switch delays; then whether the run shows the effect (CoHAC >= 0.8 in every
     mode, HAC <= 0.5 in some mode), judged per seed: yes when more than half the seeds show it. A mean over 3 seeds
     is sunk by one weak seed, and about one CoHAC seed in seven is weak (docs/results/main_job_population.md)."""
-    lines, finals, tests = [], {}, {}
+    lines, tests = [], {}
     for label, d in agent_dirs(run_dir).items():
         r = R.load(d)
         if not len(r["tests"]):
             lines.append(f"  {label:<8} no test phase")
             continue
         n_modes = int(r["tests"]["mode"].max() + 1)
-        fs = finals[label] = final_success(r["tests"])
+        fs = final_success(r["tests"])
         tests[label] = r["tests"]
         after = int(r["tests"]["after_episodes"].max())
         cells = "   ".join(f"mode {m}: {_fmt(mu, h)}" for m, (mu, h, _) in fs.items())
@@ -102,7 +102,7 @@ def verdict(run_dir: str) -> str:
             )
     head = "Verdict: greedy test success in the last test phase, mean +- 95% t-interval over seeds"
     out = [head, *lines]
-    if "cohac" in finals and "hac" in finals:
+    if "cohac" in tests and "hac" in tests:
         out.append(effect_line(tests["cohac"], tests["hac"]))
     return "\n".join(out)
 

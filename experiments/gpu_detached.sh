@@ -12,6 +12,10 @@
 # so a call killed at its limit still returns the latest snapshot. The environment passes through, e.g. the
 # determinism check docs/RESULTS.md asks for (hac's GPU runs once differed from call to call):
 #   XLA_FLAGS=--xla_gpu_deterministic_ops=true bash experiments/gpu_detached.sh start 540 --presets fig5_3 --agents hac
+# SIDE (a shell command, e.g. `bash experiments/gpu_ant_bench.sh /tmp/detached/side`) runs beside the grid in a
+# session of its own, with a tenth of the GPU's memory, 15 s after the grid (time for `--mps` to start the daemon,
+# whose pipe directory it then shares); its log and side/ant_speed.json come back too:
+#   SIDE="bash experiments/gpu_ant_bench.sh /tmp/detached/side" bash experiments/gpu_detached.sh start 540 ...
 # What .whl must hold: the pendulum presets need only optuna and its dependencies (`import cohac_jax` imports
 # optuna; MuJoCo, MJX and Brax are imported only for the ant). With the committed tree at about 34 MB, the full set of
 # ../shared/tools/offline-wheels.sh (39 MB) no longer fits the device's 64 MiB carry; the small set (7 MB) does:
@@ -29,12 +33,17 @@ if [ "$mode" = start ]; then
   PYTHONPATH=$PWD/src:/tmp/site PYTHONUNBUFFERED=1 setsid nohup python3 experiments/gpu_grid.py --ret "$RET" "$@" \
     > "$RET/driver.log" 2>&1 < /dev/null &
   echo $! > "$RET/pid"
+  if [ -n "${SIDE:-}" ]; then
+    PYTHONPATH=$PWD/src:/tmp/site PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_MEM_FRACTION=0.1 \
+      CUDA_MPS_PIPE_DIRECTORY=/tmp/mps-pipe CUDA_MPS_LOG_DIRECTORY=/tmp/mps-log setsid nohup bash -c "sleep 15; $SIDE" \
+      > "$RET/side.log" 2>&1 < /dev/null &
+  fi
   nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > "$RET/device.txt" 2>&1
 fi
 [ -f "$RET/pid" ] || { echo "no detached job on this machine (a fresh one: start again)"; exit 3; }
 copy() {
   for f in "$RET"/grid.tar.gz "$RET"/grid.tar.gz.part* "$RET"/grid.json "$RET"/claims.md "$RET"/driver.log \
-           "$RET"/device.txt /tmp/grid/grid.log; do
+           "$RET"/device.txt /tmp/grid/grid.log "$RET"/side.log "$RET"/side/ant_speed.json; do
     [ -f "$f" ] && cp "$f" "$OUT/" 2>/dev/null
   done
 }

@@ -71,15 +71,14 @@ def test_presets_run_the_default_beside_the_pinned_thesis_detector(stem, form):
     new = runs["cohac_action"]
     assert new.agent == "cohac" and new.detector.test == "action"
     d0 = DetectorConfig()
-    for f in ("spawn_test", "close_at_episode_end", "action_rho", "action_rows"):
+    fields = ("spawn_test", "close_at_episode_end", "action_rho", "action_rows", "action_min_rows")
+    for f in fields:
         assert getattr(new.detector, f) == getattr(d0, f), f
     thesis_run = runs["cohac_5modules" if stem == "fig5_11" else "cohac"]
-    for f in ("spawn_test", "close_at_episode_end", "action_rho", "action_rows"):
+    for f in fields:
         assert getattr(thesis_run.detector, f) == getattr(THESIS, f), f
     # the variant differs from the figure's CoHAC run in the detector's test alone
-    assert new.detector.replace(spawn_test="thesis", close_at_episode_end=False, action_rho=0.5, action_rows=()) == (
-        thesis_run.detector
-    )
+    assert new.detector.replace(**{f: getattr(THESIS, f) for f in fields}) == thesis_run.detector
 
 
 def test_stream_of_a_user_mode_table():

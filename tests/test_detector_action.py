@@ -75,3 +75,28 @@ def test_action_rows_read_only_the_named_rows():
         rho[read], _ = map(np.asarray, control_mismatch(det, params, o, a, n, rows))
     assert rho[()][0] > 0.9 and rho[(2,)][0] < 0.02
     assert rho[()][1] > 0.9 and rho[(2,)][1] > 0.9
+
+
+def test_a_window_shorter_than_action_min_rows_gives_no_verdict():
+    """An episode's short tail window (a handful of rows, fewer than the regression's features) neither spawns nor
+    switches; the same rows in a window of `action_min_rows` or more do, and 0 tests every window."""
+    (o, a, n), _ = stream(2, 2, seed=0, block=400, noise=0.0)
+    o1, a1, n1 = o[400:], a[400:], n[400:]  # mode 1: the flipped sign, which module 0 does not explain
+    true = np.concatenate([(A0 - np.eye(3)).T, B0.T])
+
+    def after_window(min_rows: int, n_rows: int):
+        cfg = DetectorConfig(max_modules=5, warmup_windows=0, window=100, action_min_rows=min_rows)
+        det = Detector(3, 1, cfg)
+        st = det.init(jax.random.PRNGKey(0))
+        k = jnp.broadcast_to(jnp.asarray(true, jnp.float32), (5, 4, 3))
+        st = st.replace(params=jax.tree_util.tree_map(lambda x: k if x.ndim == 3 else jnp.zeros_like(x), st.params))
+        for i in range(n_rows):
+            st = det.observe(st, o1[i], a1[i], n1[i])
+        st = det.update(st, jax.random.PRNGKey(1))
+        return int(st.active), int(np.sum(st.live)), int(st.window.count)
+
+    assert after_window(50, 8) == (0, 1, 0)  # 8 rows: no verdict (the window still closes and trains module 0)
+    assert after_window(0, 8)[1] == 2  # the same 8 rows tested: a spawn
+    assert after_window(50, 60)[:2] == (1, 2)  # 60 rows of the flipped sign: the second module spawns
+    with pytest.raises(ConfigError, match="action_min_rows"):
+        DetectorConfig(window=100, action_min_rows=101)

@@ -51,6 +51,7 @@ NEUTRAL_FIELDS: dict[tuple[str, str], Any] = {
     ("detector", "spawn_test"): "thesis",  # the thesis's window test (detector.action: the other)
     ("detector", "action_rho"): 0.5,
     ("detector", "action_rows"): (),  # every obs row (the action-response test's rows)
+    ("detector", "action_min_rows"): 0,  # the action-response test reads every window, however short
     ("hac", "lr_decay_updates"): 0,  # constant learning rates
     ("hac", "lr_final"): 0.1,  # read only with a decay
 }

@@ -22,7 +22,8 @@ relative difference
 cos / sin rows are artifacts of the state nonlinearity under a state-dependent policy and
 swamp a 50 kg pendulum's response (docs/design.md).
 Module i "explains" the window when rho_i < `action_rho`. Steps with
-little action variation give no evidence: the ridge shrinks B to 0 (rho to 0), so such windows never spawn.
+little action variation give no evidence: the ridge shrinks B to 0 (rho to 0), so such windows never spawn; nor
+does a window of fewer than `action_min_rows` rows (an episode's short tail), whose regression is noise.
 
 Decision at the window step (after warm-up; the per-step softmax rule of the thesis is unchanged): if the active
 module explains the window, nothing changes; else switch to the live module with the smallest rho if it explains
@@ -88,7 +89,7 @@ def update(det: Detector, state: DetectorState, key: Array) -> DetectorState:
 
     rho, B = control_mismatch(det, state.params, w.obs, w.action, w.next_obs, rows)
     live, active = state.live, state.active
-    tested = state.n_windows >= hp.warmup_windows
+    tested = (state.n_windows >= hp.warmup_windows) & (w.count >= cfg.action_min_rows)  # a few rows: no verdict
     best = jnp.argmin(jnp.where(live, rho, jnp.inf)).astype(jnp.int32)
     explained = rho < cfg.action_rho
     wrong = tested & ~explained[active]

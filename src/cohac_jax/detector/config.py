@@ -113,6 +113,13 @@ class DetectorConfig(_Base):
     # nonlinearity under a state-dependent policy and swamp the response of a 50 kg pendulum (docs/design.md).
     # () is the neutral value (checkpoint.NEUTRAL_FIELDS).
     action_rows: tuple[int, ...] | str = "env"
+    # "action": a window with fewer rows than this gives no verdict (no switch, no spawn; the active module still
+    # trains on it). Why: a window closed at an episode's end can hold a handful of rows, fewer than the local
+    # regression's 1 + obs_dim + action_dim features, and its rho is then noise. On figure 5.11 at the thesis's size
+    # (5 slots, NVIDIA H100, 2026-12-25) every one of the 7 spurious spawns in 5 seeds came from such a window, 3-14
+    # rows long (the 2nd window of a 503-514-action episode), and they cost mode 1 in 3 of 5 seeds
+    # (docs/design.md, "The default detector"). 0 (test every window) is the neutral value.
+    action_min_rows: int = 50
 
     def __post_init__(self) -> None:
         if isinstance(self.hidden, list):
@@ -150,6 +157,7 @@ class DetectorConfig(_Base):
         _float(self, "cusum_min_std", 0.0, 1e6, lo_open=True)
         _choice(self, "spawn_test", ("auto", "thesis", "action"))
         _float(self, "action_rho", 0.0, 1.0, lo_open=True, hi_open=True)
+        _int(self, "action_min_rows", 0, self.window)
         rows = self.action_rows
         if rows != "env" and not (
             isinstance(rows, tuple)
@@ -191,7 +199,9 @@ class DetectorConfig(_Base):
 # The thesis's detector as every run computed it before the action test became the default: what the presets that
 # reproduce the thesis pin in their [detector] tables, and the detector section of detector-less agents' canonical
 # configs (`experiment.agents.canonical`), so their fingerprints and job keys stay as they were.
-THESIS = DetectorConfig(spawn_test="thesis", close_at_episode_end=False, action_rho=0.5, action_rows=())
+THESIS = DetectorConfig(
+    spawn_test="thesis", close_at_episode_end=False, action_rho=0.5, action_rows=(), action_min_rows=0
+)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -87,7 +87,13 @@ def test_tiny_benchmark_end_to_end(tmp_path):
         [0, 1],
     )
     # relative to the thesis's detector: the default test's fields, then the tiny sizes
-    default_test = {"spawn_test": "auto", "close_at_episode_end": True, "action_rho": 0.75, "action_rows": "env"}
+    default_test = {
+        "spawn_test": "auto",
+        "close_at_episode_end": True,
+        "action_rho": 0.75,
+        "action_rows": "env",
+        "action_min_rows": 50,
+    }
     assert r["setting"] == {"window": 50, "batch_size": 10, "warmup_windows": 2, **default_test}
     assert 0.5 <= r["matched_accuracy"] <= 1.0  # Hungarian matching never scores below the majority mode share
     json.dumps(recs)  # the --json records are plain JSON
@@ -98,6 +104,12 @@ def test_tiny_benchmark_end_to_end(tmp_path):
     np.testing.assert_array_equal(a.obs, b.obs)
     np.testing.assert_array_equal(a.mode, b.mode)
     assert a.end.sum() == 2 * 6  # every episode ends once
+    # the table shows either arm alone (`--arms open`: the known arm's cells are -)
+    (o,) = B.run([spec], {"defaults": tiny}, seeds=(0, 1), arms=("open",), cache_dir=str(tmp_path), log=lambda s: None)
+    row = B.table([o]).splitlines()[-1]
+    assert "open_matched_accuracy" in o and "matched_accuracy" not in o
+    assert row.split("|")[0].split()[-1] == "-" and f"{o['open_matched_accuracy']:.3f}" in row.split("|")[1]
+    assert B.table(recs).splitlines()[-1].rstrip().endswith("|")  # the known arm alone: no open cells
 
 
 def test_episode_end_closes_the_window_in_training_episodes():

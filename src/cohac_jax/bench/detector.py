@@ -241,26 +241,31 @@ def _stream_label(r: dict[str, Any]) -> str:
 
 
 def table(records: list[dict[str, Any]]) -> str:
-    """A plain-text table, one row per record."""
+    """A plain-text table, one row per record; an arm a record lacks (`--arms open` or `known` alone) shows as -."""
     head = (
         f"{'stream':<34} {'label':<16} {'acc':>6} {'min':>6} {'delay':>5} {'max':>5} {'prem':>4} "
         f"{'fs/1e5':>7} | {'open acc':>8} {'exact':>5} {'prem':>4}"
     )
     lines = [head, "-" * len(head)]
     for r in records:
-        n = len(r["seeds"])
-        o = "open_matched_accuracy" in r
-        lines.append(
-            f"{_stream_label(r):<34} {r['label']:<16} {r['matched_accuracy']:6.3f} "
-            f"{r['min_matched_accuracy']:6.3f} {r['median_delay_windows']:5.1f} {r['max_delay_windows']:5.1f} "
-            f"{len(r['premature_spawn_seeds']):>2}/{n:<2}{r['false_switches_per_1e5']:7.1f} | "
-            + (
+        if "matched_accuracy" in r:
+            n = len(r["seeds"])
+            known = (
+                f"{r['matched_accuracy']:6.3f} {r['min_matched_accuracy']:6.3f} {r['median_delay_windows']:5.1f} "
+                f"{r['max_delay_windows']:5.1f} {len(r['premature_spawn_seeds']):>2}/{n:<2}"
+                f"{r['false_switches_per_1e5']:7.1f}"
+            )
+        else:
+            known = f"{'-':>6} {'-':>6} {'-':>5} {'-':>5} {'-':>4} {'-':>7}"
+        if "open_matched_accuracy" in r:
+            n = len(r["open_seeds"])
+            opened = (
                 f"{r['open_matched_accuracy']:8.3f} {len(r['open_exact_modules_seeds']):>2}/{n:<2} "
                 f"{len(r['open_premature_spawn_seeds']):>2}/{n}"
-                if o
-                else ""
             )
-        )
+        else:
+            opened = ""
+        lines.append(f"{_stream_label(r):<34} {r['label']:<16} {known} | {opened}")
     return "\n".join(lines)
 
 

@@ -149,6 +149,6 @@ def detector_bench(
         records = B.run(specs, settings, B.parse_seeds(seeds), tuple(arms.split(",")), cache, typer.echo)
     except ConfigError as e:
         fail(str(e))
-    typer.echo(B.table(records))
-    if json_out:
+    if json_out:  # first: the records are kept whatever the table does
         atomic_write_json(json_out, records)
+    typer.echo(B.table(records))

@@ -134,3 +134,36 @@ def test_episode_end_closes_the_window_in_training_episodes():
     assert int(ep.n_windows[0]) == 1 and int(ep.tracker.n_windows[0]) == 1
     assert int(ep.tracker.window.count[0]) == 0  # emptied
     assert int(ep.core.steps[0]) == 30 or bool(ep.core.success[0])
+
+
+def test_streams_that_switch_inside_episodes(tmp_path):
+    """`switch_steps`: the mode changes at primitive steps, inside episodes, after a geometric number of valid steps
+    with that mean; the delays come also in steps."""
+    for bad, kw in ((1, {}), (0, {}), (50, {"env": "ant_reacher"}), (50, {"policy": "trained", "policy_dir": "x"})):
+        with pytest.raises(ConfigError, match="switch_steps"):
+            streams.StreamSpec(**{"policy": "scripted", "switch_steps": bad, **kw})
+    spec = streams.StreamSpec(policy="scripted", switch_every=4, blocks=3, max_actions=100, switch_steps=40)
+    between = streams.StreamSpec(policy="scripted", switch_every=4, blocks=3, max_actions=100)
+    assert spec.key() != between.key() and "switch every ~40 steps" in spec.name
+    st = streams.make_stream(spec, (0, 1), str(tmp_path))
+    gaps, inside = [], 0
+    for i in range(2):
+        v = st.valid[i]
+        mode, end = st.mode[i][v], st.end[i][v]
+        changes = np.flatnonzero(np.diff(mode)) + 1
+        starts = set(np.r_[0, np.flatnonzero(end)[:-1] + 1].tolist())
+        inside += sum(int(c) not in starts for c in changes)
+        gaps += np.diff(np.r_[0, changes]).tolist()
+        assert set(np.unique(mode).tolist()) == {0, 1}
+    assert inside >= 10 and 20 < np.mean(gaps) < 80  # about one switch per 40 valid steps, inside episodes
+    # the benchmark on it: the record names the schedule and carries the delays in steps, which the table prints
+    (r,) = B.run(
+        [spec],
+        {"defaults": DetectorConfig(window=50, batch_size=10, warmup_windows=1)},
+        (0, 1),
+        ("known",),
+        str(tmp_path),
+        log=lambda s: None,
+    )
+    assert r["switch_steps"] == 40 and "median_delay_steps" in r and "median_delay_steps" in r["per_seed"][0]
+    assert "steps)" in B.table([r]).splitlines()[-1]

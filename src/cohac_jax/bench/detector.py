@@ -12,9 +12,9 @@ Every setting runs in two arms: `known` (max_modules = known_modes = the stream'
 `open` (max_modules = 5, known_modes unset, thesis 5.4.1). Metrics per (setting, seed), from the trace of the
 active module after every valid step:
   matched accuracy (Hungarian), switch delay in windows (median and max over the stream's mode changes;
-  inf where the new mode is never shown), premature spawns (a module first used inside a mode block whose
-  mode already has one: the initial module belongs to the first block's mode), modules used, false switches
-  per 10^5 steps (`metrics.false_switches`).
+  inf where the new mode is never shown) and in steps (median; for streams that switch inside episodes),
+  premature spawns (a module first used inside a mode block whose mode already has one: the initial module
+  belongs to the first block's mode), modules used, false switches per 10^5 steps (`metrics.false_switches`).
 """
 
 from __future__ import annotations
@@ -106,7 +106,8 @@ def arm_config(cfg: DetectorConfig, arm: str, n_modes: int) -> DetectorConfig:
 def seed_metrics(active: np.ndarray, mode: np.ndarray, window: int, n_modes: int) -> dict[str, Any]:
     """One run's metrics from its active-module trace and the true modes (valid steps only)."""
     acc = float(metrics.matched_accuracy(active, mode))
-    delays = metrics.switch_delays(active, mode) / window
+    steps = metrics.switch_delays(active, mode)
+    delays = steps / window
     # premature: a module first used inside a block whose mode already has one (module 0: the first block's)
     owned, premature = {int(mode[0])}, 0
     first = np.unique(active, return_index=True)[1]
@@ -120,6 +121,7 @@ def seed_metrics(active: np.ndarray, mode: np.ndarray, window: int, n_modes: int
         matched_accuracy=acc,
         median_delay_windows=float(np.median(delays)) if delays.size else 0.0,
         max_delay_windows=float(np.max(delays)) if delays.size else 0.0,
+        median_delay_steps=float(np.median(steps)) if steps.size else 0.0,  # switches inside episodes: in steps
         premature_spawns=premature,
         modules=int(np.unique(active).size),
         false_switches_per_1e5=1e5 * metrics.false_switches(active, mode) / len(mode),
@@ -184,6 +186,8 @@ def record(spec: StreamSpec, label: str, cfg: DetectorConfig, per_arm: dict[str,
         rec["mode_table"] = {k: list(v) for k, v in spec.mode_table}
     if spec.physics != "thesis":
         rec["physics"] = spec.physics
+    if spec.switch_steps is not None:
+        rec["switch_steps"] = spec.switch_steps  # switches inside episodes (then switch_every counts episodes only)
     for arm, rows in per_arm.items():
         pre = "" if arm == "known" else "open_"
         rec[pre + "seeds"] = [r["seed"] for r in rows]
@@ -192,6 +196,7 @@ def record(spec: StreamSpec, label: str, cfg: DetectorConfig, per_arm: dict[str,
         rec[pre + "premature_spawn_seeds"] = [r["seed"] for r in rows if r["premature_spawns"]]
         rec[pre + "median_delay_windows"] = float(np.median([r["median_delay_windows"] for r in rows]))
         rec[pre + "max_delay_windows"] = float(np.max([r["max_delay_windows"] for r in rows]))
+        rec[pre + "median_delay_steps"] = float(np.median([r["median_delay_steps"] for r in rows]))
         rec[pre + "false_switches_per_1e5"] = float(np.mean([r["false_switches_per_1e5"] for r in rows]))
         rec[pre + "spurious_modules"] = float(np.mean([max(0, r["modules"] - n) for r in rows]))
         rec[pre + "exact_modules_seeds"] = [r["seed"] for r in rows if r["modules"] == n]
@@ -237,7 +242,8 @@ def run(
 
 
 def _stream_label(r: dict[str, Any]) -> str:
-    return f"{r['mode_set']}:{r['policy']}" + (f"@{r['physics']}" if "physics" in r else "")
+    steps = f"~{r['switch_steps']}st" if "switch_steps" in r else ""
+    return f"{r['mode_set']}:{r['policy']}" + (f"@{r['physics']}" if "physics" in r else "") + steps
 
 
 def table(records: list[dict[str, Any]]) -> str:
@@ -265,7 +271,9 @@ def table(records: list[dict[str, Any]]) -> str:
             )
         else:
             opened = ""
-        lines.append(f"{_stream_label(r):<34} {r['label']:<16} {known} | {opened}")
+        show_steps = "switch_steps" in r and "median_delay_steps" in r
+        steps = f"  (median delay {r['median_delay_steps']:.0f} steps)" if show_steps else ""
+        lines.append(f"{_stream_label(r):<34} {r['label']:<16} {known} | {opened}{steps}")
     return "\n".join(lines)
 
 

@@ -76,6 +76,10 @@ class StreamSpec:
     # `modes` (then "custom"); hashable so a spec stays a value
     mode_table: tuple[tuple[str, tuple], ...] | None = None
     physics: str = "thesis"  # how the env is simulated (`EnvConfig.physics`: the ant's "fast" model)
+    # beyond the thesis: the mode switches at primitive steps, inside episodes, after a geometric number of valid
+    # steps with this mean (the order cyclic or random as `order`); None: between episodes, every
+    # `episodes_per_block()` episodes. The pendulum's random and scripted streams only.
+    switch_steps: int | None = None
 
     def __post_init__(self) -> None:
         from cohac_jax.config import EnvConfig
@@ -93,6 +97,16 @@ class StreamSpec:
         _int(self, "blocks", 2)
         if self.max_actions is not None:
             _int(self, "max_actions", 1, 100_000)
+        if self.switch_steps is not None:
+            _int(self, "switch_steps", 2, 10_000_000)
+            if self.env != "pendulum" or self.policy not in ("random", "scripted"):
+                _fail(
+                    "StreamSpec",
+                    "switch_steps",
+                    self.switch_steps,
+                    f"None for a {self.env} {self.policy} stream (switches inside episodes: the pendulum's random "
+                    "and scripted streams)",
+                )
 
     def _env_fields(self) -> dict[str, Any]:
         if self.mode_table is None:
@@ -134,7 +148,8 @@ class StreamSpec:
     @property
     def name(self) -> str:
         physics = "" if self.physics == "thesis" else f" ({self.physics} physics)"
-        return f"{self.env}/{self.modes_label}:{self.policy}{physics}"
+        steps = "" if self.switch_steps is None else f" (switch every ~{self.switch_steps} steps)"
+        return f"{self.env}/{self.modes_label}:{self.policy}{physics}{steps}"
 
     @property
     def n_modes(self) -> int:
@@ -158,6 +173,8 @@ class StreamSpec:
             d.pop("mode_table")  # the named sets' keys are as before mode tables existed
         if self.physics == "thesis":
             d.pop("physics")  # so are the thesis model's
+        if self.switch_steps is None:
+            d.pop("switch_steps")  # and those of switches between episodes
         d.update(version=STREAM_VERSION, switch_every=self.episodes_per_block(), schedule=self.order)
         if self.env == "ant_reacher" and self.policy == "random":
             d["engine"] = "mujoco-c"  # `bench.ant_streams` (the pendulum's keys are unchanged)
@@ -230,6 +247,52 @@ def _rollouts(env, policy: str, table, modes: jax.Array, key: jax.Array):
         return out
 
     return jax.vmap(episode)(modes, jax.random.split(key, modes.shape[0]))
+
+
+@partial(jax.jit, static_argnums=(0, 1, 3, 4, 5))
+def _rollouts_step_switch(env, policy: str, table, n_modes: int, order: str, n_episodes: int, mean: float, key):
+    """`_rollouts` with the mode switching at primitive steps (`StreamSpec.switch_steps`): one seed's episodes in
+    order, carrying the mode and the valid steps left to the next switch (geometric, mean `mean`) across episode
+    ends. Leaves (episodes, max_actions, ...), plus each step's mode."""
+    T, thr = env.max_actions, jnp.asarray(env.end_goal_thresholds, jnp.float32)
+    p = 1.0 / mean
+
+    def draw(k):  # valid steps to the next switch, >= 1 (geometric with success probability 1 / mean)
+        return jnp.maximum(1, jnp.ceil(jnp.log1p(-jax.random.uniform(k)) / jnp.log1p(-p))).astype(jnp.int32)
+
+    def next_mode(mode, k):
+        if order == "cyclic" or n_modes == 1:
+            return (mode + 1) % n_modes
+        return (mode + jax.random.randint(k, (), 1, n_modes)) % n_modes  # another mode, uniformly
+
+    def episode(carry, k):
+        mode, left = carry
+        kg, kr, ks = jax.random.split(k, 3)
+        goal = env.sample_end_goal(kg)
+        state = env.reset(mode_params(table, mode), kr, goal)
+
+        def step(c, kt):
+            state, done, mode, left = c
+            k_sw, k_draw, k_act = jax.random.split(kt, 3)
+            switch = (left <= 0) & ~done
+            mode = jnp.where(switch, next_mode(mode, k_sw), mode)
+            left = jnp.where(switch, draw(k_draw), left)
+            params = mode_params(table, mode)
+            obs = env.observe(state)
+            a = env.action_space.sample(k_act) if policy == "random" else _scripted_action(params, obs, k_act)
+            nxt = env.step(params, state, a)
+            o2 = env.observe(nxt)
+            hit = within(env.project_end_goal(o2), goal, thr)
+            left = left - (~done).astype(jnp.int32)
+            return (nxt, done | hit, mode, left), (obs, a, o2, ~done, mode)
+
+        init = (state, jnp.zeros((), bool), mode, left)
+        (_, _, mode, left), out = jax.lax.scan(step, init, jax.random.split(ks, T))
+        return (mode, left), out
+
+    k0, keys = jax.random.split(key)
+    carry = (jnp.zeros((), jnp.int32), draw(k0))
+    return jax.lax.scan(episode, carry, jax.random.split(keys, n_episodes))[1]
 
 
 def _policy_id(policy_dir: str) -> str:
@@ -366,6 +429,18 @@ def _generate(spec: StreamSpec, seeds: list[int]) -> list[dict[str, np.ndarray]]
             d = ant_streams.rollouts(env, spec.mode_set, m, s, spec.policy)
             d.pop("goal")  # not a stream field (the cache files keep their keys)
             out.append(d)
+        return out
+    if spec.switch_steps is not None:  # switches inside episodes (the pendulum's random / scripted streams)
+        env = make_env(spec.env, spec.max_actions, spec.physics)
+        table = env.mode_table(spec.mode_set)
+        for s in seeds:
+            key = jax.random.PRNGKey(s)
+            obs, a, o2, valid, mode = jax.device_get(
+                _rollouts_step_switch(env, spec.policy, table, spec.n_modes, spec.order, E, spec.switch_steps, key)
+            )
+            end = np.arange(valid.shape[1])[None, :] == valid.sum(1)[:, None] - 1
+            flat = lambda x: x.reshape(-1, x.shape[-1])
+            out.append(_flat(flat(obs), flat(a), flat(o2), valid.reshape(-1), end.reshape(-1), mode.reshape(-1)))
         return out
     if spec.policy in ("random", "scripted"):
         env = make_env(spec.env, spec.max_actions, spec.physics)

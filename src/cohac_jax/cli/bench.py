@@ -127,6 +127,13 @@ def detector_bench(
     policy: Annotated[str | None, typer.Option(help="results directory of a trained agent (policy 'trained')")] = None,
     switch_every: Annotated[int | None, typer.Option(help="episodes per mode block (default per policy)")] = None,
     blocks: Annotated[int, typer.Option(help="mode blocks per stream")] = 6,
+    switch_steps: Annotated[
+        int | None,
+        typer.Option(
+            help="switch the mode inside episodes, after this many primitive steps on average (the pendulum's "
+            "random and scripted streams; delays then also in steps)"
+        ),
+    ] = None,
     physics: Annotated[
         str, typer.Option(help="how the streams' env is simulated: thesis, or fast (the ant's fast model)")
     ] = "thesis",
@@ -142,7 +149,9 @@ def detector_bench(
 
     try:
         specs = [
-            bench_streams.StreamSpec.parse(s, policy, switch_every=switch_every, blocks=blocks, physics=physics)
+            bench_streams.StreamSpec.parse(
+                s, policy, switch_every=switch_every, blocks=blocks, physics=physics, switch_steps=switch_steps
+            )
             for s in (streams or list(B.DEFAULT_STREAMS))
         ]
         settings = dict(B.parse_setting(t) for t in (setting or ["defaults", "thesis"]))

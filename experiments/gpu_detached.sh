@@ -23,6 +23,12 @@
 #     --platform manylinux_2_28_x86_64 --platform manylinux2014_x86_64 -d .whlp \
 #     optuna alembic sqlalchemy colorlog mako greenlet pyyaml markupsafe
 #   call: mkdir -p .whl && cp .whlp/*.whl .whl/ && bash experiments/gpu_detached.sh start ...   (carry [".whlp"])
+# The ant's presets (fig5_4, fig5_8) need beside those the MuJoCo set (18 MB; with the tree, about 50 MB in all,
+# inside the carry; the versions of the CPU records, which ran on the GPU image's jax 0.11.2 on 2026-12-25):
+#   python3 -m pip download --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
+#     --platform manylinux_2_28_x86_64 --platform manylinux_2_27_x86_64 --platform manylinux2014_x86_64 -d .whl \
+#     mujoco==4.2.0 mujoco-core==4.2.0 mujoco-mjx==4.2.0 trimesh glfw pyopengl brax==0.14.2
+#   (brax ships the ant's asset, which `envs/ant_reacher.py` reads without importing brax; carry [".whl"])
 set -u
 mode=${1:?start|poll}; wait_s=${2:?seconds}; shift 2
 RET=/tmp/detached

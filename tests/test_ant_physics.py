@@ -38,16 +38,21 @@ def test_config_field():
 
 @pytest.mark.parametrize("name", ["fig5_4", "fig5_8"])
 def test_the_ants_cpu_presets_differ_from_the_thesis_only_as_their_comment_says(name):
+    from cohac_jax.detector.config import DetectorConfig
     from cohac_jax.experiment import presets
     from cohac_jax.grid import cpu_sweep
 
     thesis, cpu = dict(presets.get(name).runs), dict(presets.get(f"{name}-cpu").runs)
     assert set(cpu) == set(thesis)
+    d0 = DetectorConfig()
+    default_test = ("spawn_test", "close_at_episode_end", "action_rho", "action_rows", "action_min_rows")
     for label, cfg in cpu.items():
         t = thesis[label]
-        assert cfg.env == t.env.replace(physics="fast") and cfg.seeds == t.seeds and cfg.detector == t.detector
+        assert cfg.env == t.env.replace(physics="fast") and cfg.seeds == t.seeds
+        # the default detector's test over the thesis's pinned one (which never spawns on the ant)
+        assert cfg.detector == t.detector.replace(**{f: getattr(d0, f) for f in default_test})
         assert cfg.hac == t.hac.replace(hidden=(64, 64), batch_size=256)
-        assert cfg.protocol == t.protocol.replace(test_episodes_per_mode=50, chunk_episodes=25)
+        assert cfg.protocol == t.protocol.replace(test_episodes_per_mode=50, chunk_episodes=40, envs_per_run=8)
     # a run of days: trained on its own, not in the pendulum's CPU grid
     assert f"{name}-cpu" not in cpu_sweep.cpu_presets()
 

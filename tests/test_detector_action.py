@@ -99,4 +99,15 @@ def test_a_window_shorter_than_action_min_rows_gives_no_verdict():
     assert after_window(0, 8)[1] == 2  # the same 8 rows tested: a spawn
     assert after_window(50, 60)[:2] == (1, 2)  # 60 rows of the flipped sign: the second module spawns
     with pytest.raises(ConfigError, match="action_min_rows"):
-        DetectorConfig(window=100, action_min_rows=101)
+        DetectorConfig(action_min_rows=-1)
+
+    # a full window always gives a verdict: with window = 20 < action_min_rows, 20 flipped rows still spawn
+    cfg = DetectorConfig(max_modules=5, warmup_windows=0, window=20)
+    det = Detector(3, 1, cfg)
+    st = det.init(jax.random.PRNGKey(0))
+    k = jnp.broadcast_to(jnp.asarray(true, jnp.float32), (5, 4, 3))
+    st = st.replace(params=jax.tree_util.tree_map(lambda x: k if x.ndim == 3 else jnp.zeros_like(x), st.params))
+    for i in range(20):
+        st = det.observe(st, o1[i], a1[i], n1[i])
+    st = det.update(st, jax.random.PRNGKey(1))
+    assert (int(st.active), int(np.sum(st.live))) == (1, 2)

@@ -89,7 +89,8 @@ def update(det: Detector, state: DetectorState, key: Array) -> DetectorState:
 
     rho, B = control_mismatch(det, state.params, w.obs, w.action, w.next_obs, rows)
     live, active = state.live, state.active
-    tested = (state.n_windows >= hp.warmup_windows) & (w.count >= cfg.action_min_rows)  # a few rows: no verdict
+    # a few rows: no verdict (a full window always has one)
+    tested = (state.n_windows >= hp.warmup_windows) & (w.count >= min(cfg.action_min_rows, cfg.window))
     best = jnp.argmin(jnp.where(live, rho, jnp.inf)).astype(jnp.int32)
     explained = rho < cfg.action_rho
     wrong = tested & ~explained[active]

@@ -118,7 +118,8 @@ class DetectorConfig(_Base):
     # regression's 1 + obs_dim + action_dim features, and its rho is then noise. On figure 5.11 at the thesis's size
     # (5 slots, NVIDIA H100, 2026-12-25) every one of the 7 spurious spawns in 5 seeds came from such a window, 3-14
     # rows long (the 2nd window of a 503-514-action episode), and they cost mode 1 in 3 of 5 seeds
-    # (docs/design.md, "The default detector"). 0 (test every window) is the neutral value.
+    # (docs/design.md, "The default detector"). A full window always gives a verdict (the rule reads
+    # min(action_min_rows, window)), so a small `window` keeps its test. 0 (test every window) is the neutral value.
     action_min_rows: int = 50
 
     def __post_init__(self) -> None:
@@ -157,7 +158,7 @@ class DetectorConfig(_Base):
         _float(self, "cusum_min_std", 0.0, 1e6, lo_open=True)
         _choice(self, "spawn_test", ("auto", "thesis", "action"))
         _float(self, "action_rho", 0.0, 1.0, lo_open=True, hi_open=True)
-        _int(self, "action_min_rows", 0, self.window)
+        _int(self, "action_min_rows", 0, 10_000_000)
         rows = self.action_rows
         if rows != "env" and not (
             isinstance(rows, tuple)

@@ -116,7 +116,7 @@ class DetectorConfig(_Base):
     # "action": a window with fewer rows than this gives no verdict (no switch, no spawn; the active module still
     # trains on it). Why: a window closed at an episode's end can hold a handful of rows, fewer than the local
     # regression's 1 + obs_dim + action_dim features, and its rho is then noise. On figure 5.11 at the thesis's size
-    # (5 slots, NVIDIA H100, 2026-12-25) every one of the 7 spurious spawns in 5 seeds came from such a window, 3-14
+    # (5 slots, NVIDIA H100, 2026-12-25) every one of the 5 spurious spawns in 5 seeds came from such a window, 3-14
     # rows long (the 2nd window of a 503-514-action episode), and they cost mode 1 in 3 of 5 seeds
     # (docs/design.md, "The default detector"). A full window always gives a verdict (the rule reads
     # min(action_min_rows, window)), so a small `window` keeps its test. 0 (test every window) is the neutral value.

@@ -220,10 +220,20 @@ def _scripted_action(params, obs, key, noise: float = 0.1, random_prob: float = 
     return jnp.clip(u, -2.0, 2.0)[None]
 
 
+def _act_and_step(env, policy: str, params, state, goal, key):
+    """One primitive step of a random or scripted stream: (obs, action, next state, next obs, goal reached)."""
+    obs = env.observe(state)
+    a = env.action_space.sample(key) if policy == "random" else _scripted_action(params, obs, key)
+    nxt = env.step(params, state, a)
+    o2 = env.observe(nxt)
+    thr = jnp.asarray(env.end_goal_thresholds, jnp.float32)
+    return obs, a, nxt, o2, within(env.project_end_goal(o2), goal, thr)
+
+
 @partial(jax.jit, static_argnums=(0, 1))
 def _rollouts(env, policy: str, table, modes: jax.Array, key: jax.Array):
     """One seed's episodes with a random or scripted policy: leaves (episodes, max_actions, ...)."""
-    T, thr = env.max_actions, jnp.asarray(env.end_goal_thresholds, jnp.float32)
+    T = env.max_actions
 
     def episode(mode, k):
         params = mode_params(table, mode)
@@ -233,14 +243,7 @@ def _rollouts(env, policy: str, table, modes: jax.Array, key: jax.Array):
 
         def step(carry, kt):
             state, done = carry
-            obs = env.observe(state)
-            if policy == "random":
-                a = env.action_space.sample(kt)
-            else:
-                a = _scripted_action(params, obs, kt)
-            nxt = env.step(params, state, a)
-            o2 = env.observe(nxt)
-            hit = within(env.project_end_goal(o2), goal, thr)
+            obs, a, nxt, o2, hit = _act_and_step(env, policy, params, state, goal, kt)
             return (nxt, done | hit), (obs, a, o2, ~done, hit & ~done)
 
         _, out = jax.lax.scan(step, (state, jnp.zeros((), bool)), jax.random.split(ks, T))
@@ -254,8 +257,7 @@ def _rollouts_step_switch(env, policy: str, table, n_modes: int, order: str, n_e
     """`_rollouts` with the mode switching at primitive steps (`StreamSpec.switch_steps`): one seed's episodes in
     order, carrying the mode and the valid steps left to the next switch (geometric, mean `mean`) across episode
     ends. Leaves (episodes, max_actions, ...), plus each step's mode."""
-    T, thr = env.max_actions, jnp.asarray(env.end_goal_thresholds, jnp.float32)
-    p = 1.0 / mean
+    T, p = env.max_actions, 1.0 / mean
 
     def draw(k):  # valid steps to the next switch, >= 1 (geometric with success probability 1 / mean)
         return jnp.maximum(1, jnp.ceil(jnp.log1p(-jax.random.uniform(k)) / jnp.log1p(-p))).astype(jnp.int32)
@@ -277,12 +279,7 @@ def _rollouts_step_switch(env, policy: str, table, n_modes: int, order: str, n_e
             switch = (left <= 0) & ~done
             mode = jnp.where(switch, next_mode(mode, k_sw), mode)
             left = jnp.where(switch, draw(k_draw), left)
-            params = mode_params(table, mode)
-            obs = env.observe(state)
-            a = env.action_space.sample(k_act) if policy == "random" else _scripted_action(params, obs, k_act)
-            nxt = env.step(params, state, a)
-            o2 = env.observe(nxt)
-            hit = within(env.project_end_goal(o2), goal, thr)
+            obs, a, nxt, o2, hit = _act_and_step(env, policy, mode_params(table, mode), state, goal, k_act)
             left = left - (~done).astype(jnp.int32)
             return (nxt, done | hit, mode, left), (obs, a, o2, ~done, mode)
 

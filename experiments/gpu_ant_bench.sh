@@ -3,12 +3,14 @@
 # model at 1 run with 1, 16 and 64 episodes side by side, and the thesis model at 1 run (100-action episodes: a
 # full one takes minutes there), each record into DIR/bench_<name>.json, then all of them into DIR/ant_speed.json
 # ({name: {command, records}}, the layout of docs/results/ant_speed.json's "bench").
-#   bash experiments/gpu_ant_bench.sh DIR
+#   bash experiments/gpu_ant_bench.sh DIR [NAME...]     (NAMEs: only those rows, e.g. fast_e1 fast_e64)
 # On the GPU machine it runs beside a grid (experiments/gpu_detached.sh's SIDE variable).
 set -u
-dir=${1:?DIR}; mkdir -p "$dir"
+dir=${1:?DIR}; shift; mkdir -p "$dir"
+only=" $* "
 run() {
   local name=$1; shift
+  [ "$only" = "  " ] || [[ "$only" == *" $name "* ]] || return 0
   echo "== $name: cohac bench --workload ant $*"
   python3 -m cohac_jax.cli.main bench --workload ant "$@" --no-progress --json "$dir/bench_$name.json" || echo "failed: $name"
 }

@@ -14,8 +14,10 @@
 #   XLA_FLAGS=--xla_gpu_deterministic_ops=true bash experiments/gpu_detached.sh start 540 --presets fig5_3 --agents hac
 # SIDE (a shell command, e.g. `bash experiments/gpu_ant_bench.sh /tmp/detached/side`) runs beside the grid in a
 # session of its own, with a tenth of the GPU's memory, 15 s after the grid (time for `--mps` to start the daemon,
-# whose pipe directory it then shares); its log and side/ant_speed.json come back too:
+# whose pipe directory it then shares); its log and side/ant_speed.json come back too, and poll waits for it as
+# for the grid. To time on an idle card, let it wait for the grid:
 #   SIDE="bash experiments/gpu_ant_bench.sh /tmp/detached/side" bash experiments/gpu_detached.sh start 540 ...
+#   SIDE='while kill -0 $(cat /tmp/detached/pid); do sleep 5; done; bash experiments/gpu_ant_bench.sh ...' ...
 # What .whl must hold: the pendulum presets need only optuna and its dependencies (`import cohac_jax` imports
 # optuna; MuJoCo, MJX and Brax are imported only for the ant). With the committed tree at about 34 MB, the full set of
 # ../shared/tools/offline-wheels.sh (39 MB) no longer fits the device's 64 MiB carry; the small set (7 MB) does:
@@ -43,6 +45,7 @@ if [ "$mode" = start ]; then
     PYTHONPATH=$PWD/src:/tmp/site PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_MEM_FRACTION=0.1 \
       CUDA_MPS_PIPE_DIRECTORY=/tmp/mps-pipe CUDA_MPS_LOG_DIRECTORY=/tmp/mps-log setsid nohup bash -c "sleep 15; $SIDE" \
       > "$RET/side.log" 2>&1 < /dev/null &
+    echo $! > "$RET/side.pid"
   fi
   nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > "$RET/device.txt" 2>&1
 fi
@@ -54,7 +57,10 @@ copy() {
   done
 }
 end=$((SECONDS + wait_s))
-while [ $SECONDS -lt $end ] && kill -0 "$(cat "$RET/pid")" 2>/dev/null; do
+alive() {  # the grid or the SIDE job still running
+  kill -0 "$(cat "$RET/pid")" 2>/dev/null || { [ -f "$RET/side.pid" ] && kill -0 "$(cat "$RET/side.pid")" 2>/dev/null; }
+}
+while [ $SECONDS -lt $end ] && alive; do
   copy; sleep 20
 done
 copy

@@ -55,6 +55,14 @@ def test_resolve_trains_a_shared_agent_once():
     assert hac.members[0].config != hac.members[1].config
 
 
+def test_an_agent_can_be_picked_in_one_preset_only():
+    jobs = plan.resolve(plan.Spec(("fig5_3-smoke", "fig5_6-smoke"), agents=("fig5_6-smoke/cohac_action", "oracle")))
+    uses = sorted(f"{m.preset}/{m.label}" for j in jobs for m in j.members)
+    assert uses == ["fig5_6-smoke/cohac_action", "fig5_6-smoke/oracle"]
+    with pytest.raises(ConfigError, match="fig5_3-smoke/oracle"):
+        plan.resolve(plan.Spec(("fig5_3-smoke",), agents=("fig5_3-smoke/oracle",)))
+
+
 def test_detector_free_agents_ignore_the_detector_section():
     """What `canonical` relies on: the built agent (the compiled programs' key, with everything a run's state
     is made from) does not depend on the detector section for agents without a detector. That the tables are

@@ -62,9 +62,11 @@ def resolve(spec: Spec) -> list[Job]:
     for name in spec.presets:
         p = presets.get(name)
         for label, cfg in p.runs:
-            if spec.agents and label not in spec.agents:
+            # a bare label selects it in every preset, PRESET/LABEL in that preset only
+            picked = {label, f"{p.name}/{label}"} & set(spec.agents)
+            if spec.agents and not picked:
                 continue
-            matched.add(label)
+            matched |= picked
             if spec.seeds is not None:
                 cfg = cfg.replace(seeds=tuple(range(spec.seeds)))
             if spec.episodes is not None:

@@ -38,14 +38,14 @@ def test_config_field():
 
 @pytest.mark.parametrize("name", ["fig5_4", "fig5_8"])
 def test_the_ants_cpu_presets_differ_from_the_thesis_only_as_their_comment_says(name):
-    from cohac_jax.detector.config import DetectorConfig
+    from cohac_jax.detector.config import DEFAULT_TEST_FIELDS, DetectorConfig
     from cohac_jax.experiment import presets
     from cohac_jax.grid import cpu_sweep
 
     thesis, cpu = dict(presets.get(name).runs), dict(presets.get(f"{name}-cpu").runs)
     assert set(cpu) == set(thesis)
     d0 = DetectorConfig()
-    default_test = ("spawn_test", "close_at_episode_end", "action_rho", "action_rows", "action_min_rows")
+    default_test = DEFAULT_TEST_FIELDS
     for label, cfg in cpu.items():
         t = thesis[label]
         assert cfg.env == t.env.replace(physics="fast") and cfg.seeds == t.seeds

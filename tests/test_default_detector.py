@@ -11,7 +11,7 @@ from cohac_jax.bench import detector as B
 from cohac_jax.bench import streams
 from cohac_jax.cli.main import app
 from cohac_jax.config import ConfigError, EnvConfig, HacConfig
-from cohac_jax.detector.config import THESIS, DetectorConfig
+from cohac_jax.detector.config import DEFAULT_TEST_FIELDS, THESIS, DetectorConfig
 from cohac_jax.envs import make_env
 from cohac_jax.envs.ant_reacher import N_QPOS, N_QVEL
 from cohac_jax.experiment import presets
@@ -71,7 +71,7 @@ def test_presets_run_the_default_beside_the_pinned_thesis_detector(stem, form):
     new = runs["cohac_action"]
     assert new.agent == "cohac" and new.detector.test == "action"
     d0 = DetectorConfig()
-    fields = ("spawn_test", "close_at_episode_end", "action_rho", "action_rows", "action_min_rows")
+    fields = DEFAULT_TEST_FIELDS
     for f in fields:
         assert getattr(new.detector, f) == getattr(d0, f), f
     thesis_run = runs["cohac_5modules" if stem == "fig5_11" else "cohac"]

@@ -50,7 +50,11 @@ def test_fields_are_checked_and_fingerprint_neutral():
         Detector(3, 1, DetectorConfig(action_rows=(3,)))  # a row the obs doesn't have
     assert DetectorConfig(action_rows=[2]).action_rows == (2,)  # a TOML list
     d = THESIS.to_dict()  # the thesis's detector: its fingerprint as before these fields existed
-    old = {k: v for k, v in d.items() if k not in ("spawn_test", "action_rho", "action_rows")}
+    old = {
+        k: v
+        for k, v in d.items()
+        if k not in ("spawn_test", "action_rho", "action_rows", "action_min_rows", "action_gain_floor")
+    }
     assert fingerprint({"detector": d}) == fingerprint({"detector": old})
     assert fingerprint({"detector": THESIS.replace(spawn_test="action").to_dict()}) != fingerprint({"detector": old})
     assert fingerprint({"detector": THESIS.replace(action_rows=(2,)).to_dict()}) != fingerprint({"detector": old})
@@ -75,6 +79,30 @@ def test_action_rows_read_only_the_named_rows():
         rho[read], _ = map(np.asarray, control_mismatch(det, params, o, a, n, rows))
     assert rho[()][0] > 0.9 and rho[(2,)][0] < 0.02
     assert rho[()][1] > 0.9 and rho[(2,)][1] > 0.9
+
+
+def test_the_gain_floor_keeps_a_barely_responding_mode_explained_by_its_own_module():
+    """A heavy pendulum's thdot gain (0.002) learned to within an optimiser step (0.0005, sign-flipped): without the
+    floor its own module's rho is about 1 (the ratio of two noise-sized gains); with the floor at 2% of the largest
+    live gain (a light mode's 1.0) it is small, while a module 50x off (the pendulum's 1 kg against 50 kg) stays
+    unexplained."""
+    rng = np.random.default_rng(0)
+    o, a = rng.normal(size=(400, 3)).astype(np.float32), rng.uniform(-2, 2, (400, 1)).astype(np.float32)
+    n = o + a * np.array([0.0, 0.0, 0.002], np.float32)
+    rows, k = jnp.ones(400, bool), []
+    for gain in (-0.0005, 0.1, 1.0):  # the heavy mode's module, a medium one, a light one (the masses 50, 1, 0.1)
+        k.append(np.concatenate([np.zeros((3, 3)), [[0.0, 0.0, gain]]]))
+    k = jnp.asarray(np.stack(k), jnp.float32)
+    rho = {}
+    for f in (0.0, 0.02):
+        det = Detector(3, 1, DetectorConfig(max_modules=3, action_rows=(2,), action_gain_floor=f))
+        p = det.init(jax.random.PRNGKey(0)).params
+        params = jax.tree_util.tree_map(lambda x: k if x.ndim == 3 else jnp.zeros_like(x), p)
+        rho[f], _ = map(np.asarray, control_mismatch(det, params, o, a, n, rows, jnp.ones(3, bool)))
+    assert rho[0.0][0] > 0.9 and rho[0.02][0] < 0.75  # its own window: noise without the floor, explained with it
+    assert rho[0.0][1] > 0.75 and rho[0.02][1] > 0.75  # the 50x-off module: unexplained either way
+    with pytest.raises(ConfigError, match="action_gain_floor"):
+        DetectorConfig(action_gain_floor=-0.1)
 
 
 def test_a_window_shorter_than_action_min_rows_gives_no_verdict():

@@ -93,6 +93,7 @@ def test_tiny_benchmark_end_to_end(tmp_path):
         "action_rho": 0.75,
         "action_rows": "env",
         "action_min_rows": 50,
+        "action_gain_floor": 0.015,
     }
     assert r["setting"] == {"window": 50, "batch_size": 10, "warmup_windows": 2, **default_test}
     assert 0.5 <= r["matched_accuracy"] <= 1.0  # Hungarian matching never scores below the majority mode share

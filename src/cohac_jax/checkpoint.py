@@ -52,6 +52,7 @@ NEUTRAL_FIELDS: dict[tuple[str, str], Any] = {
     ("detector", "action_rho"): 0.5,
     ("detector", "action_rows"): (),  # every obs row (the action-response test's rows)
     ("detector", "action_min_rows"): 0,  # the action-response test reads every window, however short
+    ("detector", "action_gain_floor"): 0.0,  # rho's denominator without a floor
     ("hac", "lr_decay_updates"): 0,  # constant learning rates
     ("hac", "lr_final"): 0.1,  # read only with a decay
 }

@@ -13,14 +13,17 @@ least squares). The [1, s] part absorbs module i's local state error whatever it
 d T_i / d a (mean over the window), the window's local truth is G_i + B_i, and the mismatch is the symmetric
 relative difference
 
-    rho_i = ||B_i|| / (||G_i|| + ||G_i + B_i||)  in [0, 1]
+    rho_i = ||B_i|| / (||G_i|| + ||G_i + B_i|| + f max_j ||G_j||)  in [0, 1]
 
-(Frobenius norms, over the obs rows `Detector.action_rows`: `action_rows` if given, else the env's
-`action_response_rows`; all if empty): 0 when the module's action response matches, 1 for a flipped torque sign
-(B = -2G), about 0.96 between the pendulum's masses 1 and 50. The pendulum's masses need its thdot row only (its
-`action_response_rows`, with the default `action_rho = 0.75`): a linear module's action coefficients in the
-cos / sin rows are artifacts of the state nonlinearity under a state-dependent policy and
-swamp a 50 kg pendulum's response (docs/design.md).
+(f = `action_gain_floor`, j over the live modules; Frobenius norms, over the obs rows `Detector.action_rows`:
+`action_rows` if given, else the env's `action_response_rows`; all if empty): 0 when the module's action response
+matches, 1 for a flipped torque sign (B = -2G), about 0.96 between the pendulum's masses 1 and 50 (0.84 with the
+default floor while a 0.1 kg module is live). The floor: a 50 kg pendulum's gain is 1/50 of the 1 kg one's and
+smaller than Adam's step on the module's action weights, so its module's own G is noise-sized, and without the floor
+its rho on its own windows swings between 0 and 1. The pendulum's masses need its thdot row only (its
+`action_response_rows`, with the default `action_rho = 0.75`): a linear module's action coefficients in the cos /
+sin rows are artifacts of the state nonlinearity under a state-dependent policy and swamp a 50 kg pendulum's
+response (docs/design.md).
 Module i "explains" the window when rho_i < `action_rho`. Steps with
 little action variation give no evidence: the ridge shrinks B to 0 (rho to 0), so such windows never spawn; nor
 does a window of fewer than `action_min_rows` rows (an episode's short tail), whose regression is noise.
@@ -51,10 +54,12 @@ Array = jax.Array
 RIDGE = 1e-2  # ridge on each feature, relative to its mean square over the window: shrinks what barely varies
 
 
-def control_mismatch(det: Detector, params, obs: Array, action: Array, next_obs: Array, rows: Array):
+def control_mismatch(
+    det: Detector, params, obs: Array, action: Array, next_obs: Array, rows: Array, live: Array | None = None
+):
     """rho_i (module docstring; on the obs rows `det.action_rows`, all if empty) of every slot on the window rows
     `rows`, shape (max_modules,), and each slot's action block B_i (all obs rows), shape (max_modules, action_dim,
-    obs_dim)."""
+    obs_dim). `live` (the live slots) sets the gain floor's scale (`action_gain_floor`; all slots if None)."""
     n = jnp.maximum(jnp.sum(rows), 1).astype(obs.dtype)
     m = rows.astype(obs.dtype)[:, None]
     X = jnp.concatenate([jnp.ones((obs.shape[0], 1), obs.dtype), obs, action], axis=1) * m  # (n, p)
@@ -74,9 +79,14 @@ def control_mismatch(det: Detector, params, obs: Array, action: Array, next_obs:
         jac = jax.vmap(jax.jacfwd(lambda a, o: det.predict(p, o, a)), in_axes=(0, 0))(action, obs)  # (n, d, ad)
         G = jnp.sum(jnp.swapaxes(jac, 1, 2) * m[:, :, None], 0) / n  # (ad, d)
         Br, Gr = (B, G) if not rows_read else (B[:, rows_read], G[:, rows_read])  # `action_rows`: the rows rho reads
-        return jnp.linalg.norm(Br) / (jnp.linalg.norm(Gr) + jnp.linalg.norm(Gr + Br) + 1e-12), B
+        return jnp.stack([jnp.linalg.norm(Br), jnp.linalg.norm(Gr), jnp.linalg.norm(Gr + Br)]), B
 
-    return jax.vmap(one)(params)
+    norms, B = jax.vmap(one)(params)
+    b, g, gb = norms[:, 0], norms[:, 1], norms[:, 2]
+    # a gain below what the module's training resolves (a 50 kg pendulum's) makes the ratio noise: floor the
+    # denominator at a fraction of the largest live module's gain
+    floor = det.cfg.action_gain_floor * jnp.max(jnp.where(True if live is None else live, g, 0.0))
+    return b / (g + gb + floor + 1e-12), B
 
 
 def update(det: Detector, state: DetectorState, key: Array) -> DetectorState:
@@ -87,7 +97,7 @@ def update(det: Detector, state: DetectorState, key: Array) -> DetectorState:
     rows = jnp.arange(cfg.window) < w.count
     sample = lambda k: det._sample_window(w, k)
 
-    rho, B = control_mismatch(det, state.params, w.obs, w.action, w.next_obs, rows)
+    rho, B = control_mismatch(det, state.params, w.obs, w.action, w.next_obs, rows, state.live)
     live, active = state.live, state.active
     # a few rows: no verdict (a full window always has one)
     tested = (state.n_windows >= hp.warmup_windows) & (w.count >= min(cfg.action_min_rows, cfg.window))

@@ -121,6 +121,14 @@ class DetectorConfig(_Base):
     # (docs/design.md, "The default detector"). A full window always gives a verdict (the rule reads
     # min(action_min_rows, window)), so a small `window` keeps its test. 0 (test every window) is the neutral value.
     action_min_rows: int = 50
+    # "action": rho's denominator gains this fraction of the largest live module's action gain ||G|| (0: none). Why:
+    # a mode that barely responds to the action (the pendulum's 50 kg: 1/50 of the 1 kg gain) is learned only to
+    # within Adam's step, which is larger than that gain, so its module's rho on its own windows swings between 0
+    # and 1; the window then goes to another module, which learns the wrong gain. On the fig5_9-cpu policy's mass
+    # stream (`cohac detector-bench`, seeds 100-119) 0.015 lifts the matched accuracy from 0.692 to 0.983 (exactly 3
+    # modules in 19 of 20 open-arm seeds, from 1); 0.03 merges the 1 kg and 50 kg modes (0.802). docs/design.md,
+    # "The default detector". 0 is the neutral value.
+    action_gain_floor: float = 0.015
 
     def __post_init__(self) -> None:
         if isinstance(self.hidden, list):
@@ -159,6 +167,7 @@ class DetectorConfig(_Base):
         _choice(self, "spawn_test", ("auto", "thesis", "action"))
         _float(self, "action_rho", 0.0, 1.0, lo_open=True, hi_open=True)
         _int(self, "action_min_rows", 0, 10_000_000)
+        _float(self, "action_gain_floor", 0.0, 10.0)
         rows = self.action_rows
         if rows != "env" and not (
             isinstance(rows, tuple)
@@ -201,7 +210,22 @@ class DetectorConfig(_Base):
 # reproduce the thesis pin in their [detector] tables, and the detector section of detector-less agents' canonical
 # configs (`experiment.agents.canonical`), so their fingerprints and job keys stay as they were.
 THESIS = DetectorConfig(
-    spawn_test="thesis", close_at_episode_end=False, action_rho=0.5, action_rows=(), action_min_rows=0
+    spawn_test="thesis",
+    close_at_episode_end=False,
+    action_rho=0.5,
+    action_rows=(),
+    action_min_rows=0,
+    action_gain_floor=0.0,
+)
+# The fields in which the default detector differs from THESIS: what a preset's `cohac_action` variant sets over
+# its pinned thesis table.
+DEFAULT_TEST_FIELDS = (
+    "spawn_test",
+    "close_at_episode_end",
+    "action_rho",
+    "action_rows",
+    "action_min_rows",
+    "action_gain_floor",
 )
 
 

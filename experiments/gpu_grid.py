@@ -53,7 +53,11 @@ def main() -> None:
     ap.add_argument("--ret", required=True, help="folder whose files come back from the device ($OUT)")
     ap.add_argument("--out", default="/tmp/grid", help="where the grid runs (its checkpoint-free results)")
     ap.add_argument("--presets", default=",".join(plan.PENDULUM_GRID))
-    ap.add_argument("--agents", default="", help="only these run labels of the presets (comma-separated)")
+    ap.add_argument(
+        "--agents",
+        default="",
+        help="only these run labels of the presets (comma-separated; PRESET/LABEL: in that preset only)",
+    )
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--episodes", type=int, default=None, help="default: the presets' (3000)")
     ap.add_argument("--budget-s", type=float, default=520.0)

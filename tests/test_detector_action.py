@@ -139,3 +139,37 @@ def test_a_window_shorter_than_action_min_rows_gives_no_verdict():
         st = det.observe(st, o1[i], a1[i], n1[i])
     st = det.update(st, jax.random.PRNGKey(1))
     assert (int(st.active), int(np.sum(st.live))) == (1, 2)
+
+
+def test_a_test_episode_judges_its_window_without_learning():
+    """`judge` (a test episode's window step): a window the active module does not explain moves the detector to
+    the live module that does; no spawn, no parameter changes, the window empties; a short window gives no
+    verdict."""
+    (o, a, n), _ = stream(2, 2, seed=0, block=400, noise=0.0)
+    true = np.concatenate([(A0 - np.eye(3)).T, B0.T])
+    flipped = np.concatenate([(A0 - np.eye(3)).T, -B0.T])
+    # phi = 1: the per-step rule never switches, so any switch here is the window verdict's
+    cfg = DetectorConfig(max_modules=3, warmup_windows=0, window=100, phi=1.0)
+    det = Detector(3, 1, cfg)
+    st = det.init(jax.random.PRNGKey(0))
+    k = jnp.asarray(np.stack([true, flipped, true]), jnp.float32)
+    st = st.replace(
+        params=jax.tree_util.tree_map(lambda x: k if x.ndim == 3 else jnp.zeros_like(x), st.params),
+        live=jnp.array([True, True, False]),
+        active=jnp.asarray(1, jnp.int32),
+        lam=jnp.array([0.0, 1.0, 0.0]),
+    )
+
+    def judged(n_rows: int):
+        s = st
+        for i in range(n_rows):  # mode 0's rows, which the active (flipped) module does not explain
+            s = det.observe(s, o[i], a[i], n[i])
+        return det.judge(s)
+
+    out = judged(60)
+    assert int(out.active) == 0 and int(out.window.count) == 0 and np.asarray(out.live).tolist() == [True, True, False]
+    np.testing.assert_array_equal(np.asarray(out.lam), [1.0, 0.0, 0.0])
+    for x, y in zip(jax.tree_util.tree_leaves(out.params), jax.tree_util.tree_leaves(st.params), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))  # nothing learned
+    assert int(judged(10).active) == 1  # 10 rows < action_min_rows (30): no verdict
+    assert det.judges_in_tests and not Detector(3, 1, THESIS).judges_in_tests

@@ -92,7 +92,7 @@ def test_tiny_benchmark_end_to_end(tmp_path):
         "close_at_episode_end": True,
         "action_rho": 0.75,
         "action_rows": "env",
-        "action_min_rows": 50,
+        "action_min_rows": 30,
         "action_gain_floor": 0.015,
     }
     assert r["setting"] == {"window": 50, "batch_size": 10, "warmup_windows": 2, **default_test}

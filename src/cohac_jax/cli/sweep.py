@@ -131,7 +131,10 @@ def grid_cmd(
     set_: Annotated[
         list[str] | None, typer.Option("--set", help="override SECTION.FIELD=VALUE for every agent")
     ] = None,
-    agent: Annotated[list[str] | None, typer.Option(help="only these agents/variants of the presets")] = None,
+    agent: Annotated[
+        list[str] | None,
+        typer.Option(help="only these agents/variants of the presets (PRESET/LABEL: in that preset only)"),
+    ] = None,
     smoke: Annotated[bool, typer.Option(help="each preset's CPU-sized -smoke variant")] = False,
     procs: Annotated[int | None, typer.Option(min=1, help="worker processes (default 1: a thread per program)")] = None,
     budget_s: Annotated[

@@ -137,3 +137,24 @@ def update(det: Detector, state: DetectorState, key: Array) -> DetectorState:
         last_window_spawned=spawn,
         loss_scale=jnp.sum(jnp.where(state.live, mean_loss, 0.0)) / jnp.sum(state.live),
     )
+
+
+def judge(det: Detector, state: DetectorState) -> DetectorState:
+    """The window step of a test episode (nothing learns): the action test's verdict moves the active module to
+    the live one with the smallest rho when the active one does not explain the window and that one does; no spawn,
+    no training; the window empties. Why: in a test phase the per-step softmax rule alone is all that could
+    switch, and between masses (a 50 kg module acting in the 1 kg mode) it never does."""
+    cfg = det.cfg
+    w = state.window
+    rows = jnp.arange(cfg.window) < w.count
+    rho, _ = control_mismatch(det, state.params, w.obs, w.action, w.next_obs, rows, state.live)
+    tested = (state.n_windows >= state.hp.warmup_windows) & (w.count >= min(cfg.action_min_rows, cfg.window))
+    best = jnp.argmin(jnp.where(state.live, rho, jnp.inf)).astype(jnp.int32)
+    explained = rho < cfg.action_rho
+    switch = tested & ~explained[state.active] & explained[best]
+    one_hot = (jnp.arange(cfg.max_modules) == best).astype(jnp.float32)
+    return state.replace(
+        active=jnp.where(switch, best, state.active),
+        lam=jnp.where(switch, one_hot, state.lam),
+        window=w.replace(count=jnp.zeros((), jnp.int32)),
+    )

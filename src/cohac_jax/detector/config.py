@@ -119,8 +119,11 @@ class DetectorConfig(_Base):
     # (5 slots, NVIDIA H100, 2026-12-25) every one of the 5 spurious spawns in 5 seeds came from such a window, 3-14
     # rows long (the 2nd window of a 503-514-action episode), and they cost mode 1 in 3 of 5 seeds
     # (docs/design.md, "The default detector"). A full window always gives a verdict (the rule reads
-    # min(action_min_rows, window)), so a small `window` keeps its test. 0 (test every window) is the neutral value.
-    action_min_rows: int = 50
+    # min(action_min_rows, window)), so a small `window` keeps its test. Why 30 (6 rows per feature on the pendulum),
+    # not more: a policy that ends its episodes fast makes every window short, and then no window is tested; on the
+    # scripted mass stream (`cohac detector-bench`, seeds 100-119) 15, 20 and 30 score 0.985, 50 scores 0.922.
+    # 0 (test every window) is the neutral value.
+    action_min_rows: int = 30
     # "action": rho's denominator gains this fraction of the largest live module's action gain ||G|| (0: none). Why:
     # a mode that barely responds to the action (the pendulum's 50 kg: 1/50 of the 1 kg gain) is learned only to
     # within Adam's step, which is larger than that gain, so its module's rho on its own windows swings between 0

@@ -11,7 +11,8 @@ along a leading module axis, each with its own Adam state, a `live` mask and the
                   score live modules and candidate on the window's mean losses, switch rule, keep the candidate
                   only if it became active (else reset it to its initial values), train the active module, empty
                   the window. This is the *only* learning step: a caller that must not learn (test episodes)
-                  calls `observe(..., record=False)` and never `update`, which scores and switches only.
+                  never calls `update`; it calls `observe(..., record=False)`, which scores and switches only, or
+                  (the action test: `judges_in_tests`) records the window and closes it with `judge`.
   `maybe_update`  `update` when the window is full, else nothing.
 
 Everything is jittable and vmappable: a batch of runs is `jax.vmap` of these functions over states, keys and
@@ -272,6 +273,15 @@ class Detector:
 
     def window_pending(self, state: DetectorState) -> Array:
         return state.window.count > 0
+
+    @property
+    def judges_in_tests(self) -> bool:
+        """`hac.acting.collect` then fills the window in test episodes too and closes it with `judge`."""
+        return self.cfg.test == "action"
+
+    def judge(self, state: DetectorState) -> DetectorState:
+        """The window step of a test episode: switch only, nothing learns (`detector.action.judge`)."""
+        return detector_action.judge(self, state)
 
     # --- TrainModule (Alg 4.2) ----------------------------------------------------------------------
     def _train(

@@ -306,6 +306,9 @@ class Tracker(Protocol):
 
     def window_record(self, state: PyTree) -> dict[str, Array]: ...
 
+    # optional: `closes_at_episode_end`, `window_pending`; `judges_in_tests` with `judge(state)` (a test episode's
+    # window step: switch only)
+
 
 @struct.dataclass
 class Episode:
@@ -341,7 +344,8 @@ def collect(
     oracle). With a `tracker`, the moduled level follows the detector's active module step by step; the
     detector scores every primitive transition, and (when `learn_tracker`) closes its windows inside
     the loop: the window update runs under a batch-level `cond`, so it costs nothing on steps where
-    no run's window is full.
+    no run's window is full. Without `learn_tracker` a tracker that `judges_in_tests` closes them with its
+    verdict alone (a switch; nothing learns).
     """
     runs = key.shape[0]  # episodes in the batch (runs x n_envs)
     n_runs = runs // n_envs
@@ -362,6 +366,8 @@ def collect(
     else:
         windows = None
     tkeys = jax.vmap(lambda k: jax.random.fold_in(k, 1))(lead(key))
+    # a test episode of the action test: its windows fill and close with the verdict alone (`Tracker.judge`)
+    judging = tracker is not None and not learn_tracker and getattr(tracker, "judges_in_tests", False)
 
     def current_modules(ts):
         if tracker is None:
@@ -375,7 +381,7 @@ def collect(
         usage = usage + jax.nn.one_hot(mods[:, moduled_level], n_mod, dtype=jnp.int32) * running[:, None]
         core, rows, (o, a, o2) = jax.vmap(lambda *x: step(hac, *x, train))(agent, env_params, mods, context, core, rows)
         if tracker is not None:
-            ts = jax.vmap(lambda *x: tracker.observe(*x, record=learn_tracker))(
+            ts = jax.vmap(lambda *x: tracker.observe(*x, record=learn_tracker or judging))(
                 ts, lead(o), lead(a), lead(o2), lead(running)
             )
             if learn_tracker:
@@ -383,6 +389,8 @@ def collect(
                 ts, windows, n_windows = jax.lax.cond(
                     jnp.any(full), partial(close_windows, full, it), lambda args: args, (ts, windows, n_windows)
                 )
+            elif judging:
+                ts = judge_windows(jax.vmap(tracker.window_full)(ts), ts)
         return core, rows, ts, usage, windows, n_windows, it + 1
 
     def close_windows(full, it, args):
@@ -400,6 +408,15 @@ def collect(
         )
         return ts, windows, n_windows + full.astype(jnp.int32)
 
+    def judge_windows(due, ts):
+        """A test episode's window step where `due` (runs,): the verdict only (`Tracker.judge`)."""
+
+        def do(ts):
+            pick = lambda n, o: jnp.where(due.reshape((-1,) + (1,) * (n.ndim - 1)), n, o)
+            return jax.tree_util.tree_map(pick, jax.vmap(tracker.judge)(ts), ts)
+
+        return jax.lax.cond(jnp.any(due), do, lambda t: t, ts)
+
     def body(carry):
         # several primitive steps per iteration: one loop predicate (a device-to-host copy on a GPU) per k steps;
         # a finished run stands still, so the extra steps at the end change nothing
@@ -416,6 +433,8 @@ def collect(
         ts, windows, n_windows = jax.lax.cond(
             jnp.any(pending), partial(close_windows, pending, it), lambda args: args, (ts, windows, n_windows)
         )
+    if judging and tracker.closes_at_episode_end:
+        ts = judge_windows(jax.vmap(tracker.window_pending)(ts), ts)
     if train:
         rows = tuple(_unpack_rows(hac, i, r) for i, r in enumerate(rows))
     return Episode(core, rows, ts, usage, windows, n_windows)

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The ant's speed on one device (issue: the ant at accelerator speed): `cohac bench --workload ant` for the fast
+# The ant's speed on one device: `cohac bench --workload ant` for the fast
 # model at 1 run with 1, 16 and 64 episodes side by side, and the thesis model at 1 run (100-action episodes: a
 # full one takes minutes there), each record into DIR/bench_<name>.json, then all of them into DIR/ant_speed.json
 # ({name: {command, records}}, the layout of docs/results/ant_speed.json's "bench").

@@ -89,6 +89,15 @@ def control_mismatch(
     return b / (g + gb + floor + 1e-12), B
 
 
+def _verdict(det: Detector, state: DetectorState, rho: Array) -> tuple[Array, Array, Array]:
+    """Whether the window gets a verdict (after warm-up, at least `action_min_rows` rows: a full window always),
+    the live slot with the smallest rho, and which slots explain the window."""
+    cfg, w = det.cfg, state.window
+    tested = (state.n_windows >= state.hp.warmup_windows) & (w.count >= min(cfg.action_min_rows, cfg.window))
+    best = jnp.argmin(jnp.where(state.live, rho, jnp.inf)).astype(jnp.int32)
+    return tested, best, rho < cfg.action_rho
+
+
 def update(det: Detector, state: DetectorState, key: Array) -> DetectorState:
     """The window step of `spawn_test = "action"` (module docstring); `Detector._update`'s contract."""
     cfg, M, hp = det.cfg, det.cfg.max_modules, state.hp
@@ -99,10 +108,7 @@ def update(det: Detector, state: DetectorState, key: Array) -> DetectorState:
 
     rho, B = control_mismatch(det, state.params, w.obs, w.action, w.next_obs, rows, state.live)
     live, active = state.live, state.active
-    # a few rows: no verdict (a full window always has one)
-    tested = (state.n_windows >= hp.warmup_windows) & (w.count >= min(cfg.action_min_rows, cfg.window))
-    best = jnp.argmin(jnp.where(live, rho, jnp.inf)).astype(jnp.int32)
-    explained = rho < cfg.action_rho
+    tested, best, explained = _verdict(det, state, rho)
     wrong = tested & ~explained[active]
     spawn = wrong & ~explained[best] & (jnp.sum(live) < cfg.spawn_cap)
     cand = jnp.argmin(live).astype(jnp.int32)  # first free slot (0 if none: then spawn is False)
@@ -148,9 +154,7 @@ def judge(det: Detector, state: DetectorState) -> DetectorState:
     w = state.window
     rows = jnp.arange(cfg.window) < w.count
     rho, _ = control_mismatch(det, state.params, w.obs, w.action, w.next_obs, rows, state.live)
-    tested = (state.n_windows >= state.hp.warmup_windows) & (w.count >= min(cfg.action_min_rows, cfg.window))
-    best = jnp.argmin(jnp.where(state.live, rho, jnp.inf)).astype(jnp.int32)
-    explained = rho < cfg.action_rho
+    tested, best, explained = _verdict(det, state, rho)
     switch = tested & ~explained[state.active] & explained[best]
     one_hot = (jnp.arange(cfg.max_modules) == best).astype(jnp.float32)
     return state.replace(

@@ -310,6 +310,11 @@ class Tracker(Protocol):
     # window step: switch only)
 
 
+def _where_runs(mask: Array, new: PyTree, old: PyTree) -> PyTree:
+    """`new` for the runs where `mask` (runs,), else `old`, leaf by leaf."""
+    return jax.tree_util.tree_map(lambda n, o: jnp.where(mask.reshape((-1,) + (1,) * (n.ndim - 1)), n, o), new, old)
+
+
 @struct.dataclass
 class Episode:
     core: Core  # final per-run episode state (steps, success, n_rows, ...)
@@ -396,9 +401,7 @@ def collect(
     def close_windows(full, it, args):
         ts, windows, n_windows = args
         ks = jax.vmap(lambda k: jax.random.fold_in(k, it))(tkeys)
-        upd = jax.vmap(tracker.update)(ts, ks)
-        pick = lambda n, o: jnp.where(full.reshape((-1,) + (1,) * (n.ndim - 1)), n, o)
-        ts = jax.tree_util.tree_map(pick, upd, ts)
+        ts = _where_runs(full, jax.vmap(tracker.update)(ts, ks), ts)
         rec = jax.vmap(tracker.window_record)(ts)
         idx = jnp.where(full, n_windows, windows_cap)
         windows = jax.tree_util.tree_map(
@@ -411,11 +414,7 @@ def collect(
     def judge_windows(due, ts):
         """A test episode's window step where `due` (runs,): the verdict only (`Tracker.judge`)."""
 
-        def do(ts):
-            pick = lambda n, o: jnp.where(due.reshape((-1,) + (1,) * (n.ndim - 1)), n, o)
-            return jax.tree_util.tree_map(pick, jax.vmap(tracker.judge)(ts), ts)
-
-        return jax.lax.cond(jnp.any(due), do, lambda t: t, ts)
+        return jax.lax.cond(jnp.any(due), lambda t: _where_runs(due, jax.vmap(tracker.judge)(t), t), lambda t: t, ts)
 
     def body(carry):
         # several primitive steps per iteration: one loop predicate (a device-to-host copy on a GPU) per k steps;

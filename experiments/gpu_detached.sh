@@ -14,7 +14,7 @@
 #   XLA_FLAGS=--xla_gpu_deterministic_ops=true bash experiments/gpu_detached.sh start 540 --presets fig5_3 --agents hac
 # SIDE (a shell command, e.g. `bash experiments/gpu_ant_bench.sh /tmp/detached/side`) runs beside the grid in a
 # session of its own, with a tenth of the GPU's memory, 15 s after the grid (time for `--mps` to start the daemon,
-# whose pipe directory it then shares); its log and side/ant_speed.json come back too, and poll waits for it as
+# whose pipe directory it then shares); its log and the JSON files of side/ come back too, and poll waits for it as
 # for the grid. To time on an idle card, let it wait for the grid:
 #   SIDE="bash experiments/gpu_ant_bench.sh /tmp/detached/side" bash experiments/gpu_detached.sh start 540 ...
 #   SIDE='while kill -0 $(cat /tmp/detached/pid); do sleep 5; done; bash experiments/gpu_ant_bench.sh ...' ...
@@ -52,7 +52,7 @@ fi
 [ -f "$RET/pid" ] || { echo "no detached job on this machine (a fresh one: start again)"; exit 3; }
 copy() {
   for f in "$RET"/grid.tar.gz "$RET"/grid.tar.gz.part* "$RET"/grid.json "$RET"/claims.md "$RET"/driver.log \
-           "$RET"/device.txt /tmp/grid/grid.log "$RET"/side.log "$RET"/side/ant_speed.json; do
+           "$RET"/device.txt /tmp/grid/grid.log "$RET"/side.log "$RET"/side/*.json; do
     [ -f "$f" ] && cp "$f" "$OUT/" 2>/dev/null
   done
 }

@@ -346,3 +346,29 @@ def test_agents_drawn_together_get_distinct_colours(tmp_path):
     # an agent keeps its own colour beside others, and a variant drawn without its base keeps the base's
     assert P.style._colors(["hac", "cohac"]) == {"hac": "tab:orange", "cohac": "tab:blue"}
     assert P.style._colors(["cohac_other", "hac"])["cohac_other"] == "tab:blue"
+
+
+@pytest.mark.parametrize("fid", ["5.3", "5.6", "5.9", "5.11", "5.13"])
+def test_the_default_detector_is_drawn_beside_the_thesis_detector(tmp_path, monkeypatch, caplog, fid):
+    # the presets of these figures run `cohac_action` beside `cohac`: each figure shows both, and one that lacks
+    # it names no missing agent for it
+    legends: list[str] = []
+    save = Figure.savefig
+
+    def spy(fig, *a, **k):
+        legends.extend(t.get_text() for ax in fig.axes if ax.get_legend() for t in ax.get_legend().get_texts())
+        return save(fig, *a, **k)
+
+    monkeypatch.setattr(Figure, "savefig", spy)
+    thesis = {"5.11": "cohac_5modules", "5.13": "cohac_buffer"}.get(fid, "cohac")
+    n = 3 if fid == "5.9" else 2
+    for i, a in enumerate(dict.fromkeys([thesis, "cohac", "oracle"])):
+        make_results(tmp_path / "without" / a, a, n_modes=n, seed=i, windows=a != "oracle", max_modules=None)
+    with caplog.at_level(logging.WARNING, logger="cohac_jax.plots"):
+        check_png(P.FIGURES[fid](str(tmp_path / "without"), tmp_path / "a.png"))
+    assert "cohac_action" not in caplog.text
+    assert not any("default detector" in t for t in legends)
+    for i, a in enumerate(dict.fromkeys([thesis, "cohac", "oracle", "cohac_action"])):
+        make_results(tmp_path / "with" / a, a, n_modes=n, seed=10 + i, windows=a != "oracle")
+    check_png(P.FIGURES[fid](str(tmp_path / "with"), tmp_path / "b.png"))
+    assert any("default detector" in t for t in legends)

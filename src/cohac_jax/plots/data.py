@@ -117,9 +117,16 @@ def _groups(preset: Source) -> dict[str, dict[str, Any]]:
 
 
 class Pick:
-    """The agents a figure wants, looked up in a preset by candidate labels; the missing ones are noted."""
+    """The agents a figure wants, looked up in a preset by candidate labels; the missing ones are noted, except
+    the `optional` keys (drawn when the preset has them: the default detector's `cohac_action` beside the thesis's)."""
 
-    def __init__(self, preset: Source, wanted: Sequence[tuple[str, Sequence[str]]], figure: str):
+    def __init__(
+        self,
+        preset: Source,
+        wanted: Sequence[tuple[str, Sequence[str]]],
+        figure: str,
+        optional: Sequence[str] = (),
+    ):
         avail = discover(preset)
         self.runs: dict[str, Results] = {}
         self.missing: list[str] = []
@@ -131,7 +138,8 @@ class Pick:
                     if got is not None:
                         break
             if got is None:
-                self.missing.append(key)
+                if key not in optional:
+                    self.missing.append(key)
             else:
                 self.runs[key] = got
         if self.missing:

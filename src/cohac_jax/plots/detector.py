@@ -109,15 +109,18 @@ def _trace_panel(ax: Axes, res: Results | None, run: int, letter: str, title: st
 
 
 _UNKNOWN = ("cohac_5modules", "cohac_unknown", "cohac_unknown_modes", "cohac")
+_ACTION = "cohac_action"  # the library's default detector, beside the thesis's where a preset runs it
 
 
 def fig_5_11(preset: Source, out: str | os.PathLike, run: int = 0, stat: str = "mean") -> str:
     """Unknown number of modes (more modules allowed than modes): success vs the oracle, a mode trace of one
     run and, when windows.csv has it, the number of live modules."""
-    pick = Pick(preset, [(_UNKNOWN[0], _UNKNOWN[1:]), ("oracle", ())], "5.11")
-    names = {_UNKNOWN[0]: "CoHAC, number of modes unknown"}
-    res = pick.runs.get(_UNKNOWN[0])
-    has_live = res is not None and bool(col(res["windows"], "n_live")) and len(res["windows"]) > 0
+    pick = Pick(preset, [(_UNKNOWN[0], _UNKNOWN[1:]), (_ACTION, ()), ("oracle", ())], "5.11", optional=(_ACTION,))
+    names = {_UNKNOWN[0]: "CoHAC, number of modes unknown", _ACTION: "CoHAC, default detector, modes unknown"}
+    res = pick.runs.get(_UNKNOWN[0], pick.runs.get(_ACTION))  # the trace: the thesis detector's where it ran
+    live = {k: r for k, r in pick.only(_UNKNOWN[0], _ACTION).items() if col(r["windows"], "n_live")}
+    live = {k: r for k, r in live.items() if len(r["windows"]) > 0}
+    has_live = bool(live)
     fig = Figure(figsize=(16.5 if has_live else 12.5, 4.4), dpi=110, layout="constrained")
     FigureCanvasAgg(fig)
     widths = [1.0, 1.6] + ([0.9] if has_live else [])
@@ -127,7 +130,7 @@ def fig_5_11(preset: Source, out: str | os.PathLike, run: int = 0, stat: str = "
     cfg = pick.any_config()
     _trace_panel(axes[1], res, run, "b", "Predicted vs true mode, run {run}", "Predicted vs true mode")
     if has_live:
-        live_modules_over_training(axes[2], {_UNKNOWN[0]: res}, names=names, legend=False)
+        live_modules_over_training(axes[2], live, names=names, legend=False)
         mm = find(res["config"], "max_modules")
         if isinstance(mm, int):
             axes[2].axhline(mm, color="gray", ls="--", lw=1, label=f"allowed ({mm})")
@@ -176,11 +179,15 @@ def fig_5_12(preset: Source, out: str | os.PathLike, run: int = 0) -> str:
 def fig_5_13(preset: Source, out: str | os.PathLike, run: int = 0, stat: str = "mean") -> str:
     """Persistent-buffer detector vs the chosen one: success, active-module loss, and a trace of the buffer
     variant."""
-    pick = Pick(preset, [("cohac", ()), ("cohac_buffer", ("buffer",))], "5.13")
+    pick = Pick(preset, [("cohac", ()), ("cohac_buffer", ("buffer",)), (_ACTION, ())], "5.13", optional=(_ACTION,))
     fig = Figure(figsize=(17.0, 4.4), dpi=110, layout="constrained")
     FigureCanvasAgg(fig)
     axes = fig.subplots(1, 3, gridspec_kw={"width_ratios": [1.0, 1.0, 1.5]})
-    names = {"cohac": "CoHAC (window-only detector)", "cohac_buffer": "Persistent-buffer detector"}
+    names = {
+        "cohac": "CoHAC (window-only detector)",
+        "cohac_buffer": "Persistent-buffer detector",
+        _ACTION: "CoHAC, default detector (action test)",
+    }
     success_over_training(axes[0], pick.runs, stat=stat, names=names)
     _panel(axes[0], "a", "Success rate")
     module_loss(axes[1], pick.runs, names=names)

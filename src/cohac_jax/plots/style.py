@@ -16,6 +16,7 @@ from cohac_jax import metrics as M
 
 DISPLAY: dict[str, str] = {
     "cohac": "CoHAC",
+    "cohac_action": "CoHAC, default detector (action test)",
     "hac": "HAC",
     "ddpg": "Adapted DDPG",
     "flat_cohac": "Flat CoHAC",
@@ -34,6 +35,7 @@ DISPLAY: dict[str, str] = {
 
 _PALETTE = {
     "cohac": "tab:blue",
+    "cohac_action": "navy",
     "hac": "tab:orange",
     "ddpg": "tab:green",
     "flat_cohac": "tab:red",

@@ -109,8 +109,12 @@ def length_over_training(
     return drawn
 
 
+# the library's default detector, drawn beside the thesis detector's cohac where a preset runs it
+ACTION = ("cohac_action", ())
+
+
 def _success_length(preset: Source, out, figure: str, title: str, wanted, names=None, stat: str = "mean") -> str:
-    pick = Pick(preset, wanted, figure)
+    pick = Pick(preset, wanted, figure, optional=(ACTION[0],))
     cfg = pick.any_config()
     env = env_title(cfg, _n_modes(cfg, next(iter(pick.runs.values()), None)) if pick.runs else None)
     fig, axes = _new(1, 2)
@@ -121,8 +125,8 @@ def _success_length(preset: Source, out, figure: str, title: str, wanted, names=
     return _save(fig, out, f"{title}{': ' + env if env else ''}", pick.missing)
 
 
-_BASELINES = [("cohac", ()), ("hac", ()), ("ddpg", ()), ("flat_cohac", ())]
-_VS_ORACLE = [("cohac", ()), ("oracle", ())]
+_BASELINES = [("cohac", ()), ACTION, ("hac", ()), ("ddpg", ()), ("flat_cohac", ())]
+_VS_ORACLE = [("cohac", ()), ACTION, ("oracle", ())]
 
 
 def fig_5_3(preset: Source, out: str | os.PathLike, stat: str = "mean") -> str:
@@ -147,7 +151,7 @@ def fig_5_8(preset: Source, out: str | os.PathLike, stat: str = "mean") -> str:
 
 def fig_5_9(preset: Source, out: str | os.PathLike, stat: str = "mean") -> str:
     """3-mode pendulum, cohac vs oracle: success overall and episode length (top), success per mode (bottom)."""
-    pick = Pick(preset, _VS_ORACLE, "5.9")
+    pick = Pick(preset, _VS_ORACLE, "5.9", optional=(ACTION[0],))
     cfg = pick.any_config()
     n = max([_n_modes(r["config"] or cfg, r) for r in pick.runs.values()] or [_n_modes(cfg)])
     fig = Figure(figsize=(max(11.2, 4.0 * n), 8.4), dpi=110, layout="constrained")

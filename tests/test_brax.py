@@ -109,6 +109,10 @@ def test_config_errors_name_the_field():
         (dict(agent="brax_ppo", brax=B.BraxConfig(num_envs=4)), "ppo_unroll_length"),
         (dict(agent="brax_td3"), "agent"),
         (dict(brax=B.BraxConfig(num_envs=4, sac_min_replay_size=10_000)), "sac_min_replay_size"),
+        (
+            dict(env=EnvConfig(max_actions=20, switch_every=4, switch_steps=100), brax=B.BraxConfig(num_envs=4)),
+            "steps = 100",
+        ),
     ):
         with pytest.raises(ConfigError, match=field):
             B.BraxExperimentConfig(**{**small, **kw})

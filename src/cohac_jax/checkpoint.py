@@ -47,6 +47,7 @@ def _unpack(restored: PyTree, like: PyTree) -> PyTree:
 # the value that leaves every computation as it was; tests/test_fingerprint.py pins every preset's fingerprints.
 NEUTRAL_FIELDS: dict[tuple[str, str], Any] = {
     ("env", "mode_table"): None,  # a named mode set: as before mode tables existed
+    ("env", "switch_steps"): 0,  # modes switch between episodes only
     ("env", "physics"): "thesis",  # the ant's thesis model (envs/ant_reacher.py PHYSICS), the only one before
     ("detector", "spawn_test"): "thesis",  # the thesis's window test (detector.action: the other)
     ("detector", "action_rho"): 0.5,

@@ -64,6 +64,11 @@ class EnvConfig(_Base):
     max_actions: int | None = None  # primitive-action budget per episode (None: the env's own, 1000)
     switch_every: int = 200  # training episodes between mode switches
     schedule: str = "cyclic"  # cyclic | random
+    # > 0: the mode switches at primitive training steps instead, each step with probability 1 / switch_steps (a mean
+    # interval of switch_steps steps, so some episodes hold a switch and some none), in the order `schedule`; an
+    # episode starts in the mode the run's last one ended in, and `switch_every` is then unused. Test episodes keep
+    # one mode each. 0: switches between episodes only (`switch_every`).
+    switch_steps: int = 0
     mode_table: dict[str, tuple] | None = None  # e.g. {"length": (0.5, 1.0)}; None: the named set `modes`
     # how the ant is simulated (`envs/ant_reacher.py`): "thesis" (HAC's model: RK4, MuJoCo's default solver, every
     # geom colliding) or "fast" (the same task, cheaper simulation settings; docs/results/ant_fidelity.md)
@@ -102,6 +107,10 @@ class EnvConfig(_Base):
             _int(self, "max_actions", 1, 100_000)
         _int(self, "switch_every", 1)
         _choice(self, "schedule", SCHEDULES)
+        if type(self.switch_steps) is not int or self.switch_steps != 0:
+            _int(self, "switch_steps", 2, 100_000_000)  # 1 would switch at every step
+            if table.n_modes < 2:
+                _fail("EnvConfig", "switch_steps", self.switch_steps, f"0 with one mode (modes = '{self.modes}')")
 
     @property
     def table(self):

@@ -90,6 +90,12 @@ def train_rows(m: dict, seeds: tuple[int, ...], start: int, chunk: int) -> pd.Da
     }
     for k in range(usage.shape[-1]):
         cols[f"steps_module_{k}"] = usage[..., k].reshape(-1)
+    if "usage_modes" in m:  # switches inside episodes: the mode it started in, its switches, module x mode steps
+        cols["switches"] = m["switches"].reshape(-1)
+        um = m["usage_modes"]  # (n, runs, n_modules, n_modes)
+        for k in range(um.shape[-2]):
+            for j in range(um.shape[-1]):
+                cols[f"steps_module_{k}_mode_{j}"] = um[..., k, j].reshape(-1)
     for key, v in m.items():
         if key.startswith(("critic_loss_", "actor_loss_", "q_mean_", "reached_", "buffer_")):
             cols[key] = np.asarray(v).reshape(-1)
@@ -236,11 +242,15 @@ def summarize_frames(tests: pd.DataFrame, train: pd.DataFrame, windows: pd.DataF
         out["best_success"] = float(success_curve(tests)["mean"].max())
     if len(train) and "steps_module_1" in train:
         accs, live = [], []
-        steps_cols = sorted(c for c in train if c.startswith("steps_module_"))
+        steps_cols = sorted(c for c in train if c.startswith("steps_module_") and "_mode_" not in c)
+        joint = "switches" in train  # switches inside episodes: the module x mode step counts
         for _, g in train.groupby("run"):
-            # exact per-step accuracy: the episode's mode is constant, so usage counts form the confusion
+            # exact per-step accuracy: usage counts per true mode form the confusion
             conf = np.zeros((len(steps_cols), n_modes))
-            for mode, gm in g.groupby("true_mode"):
+            if joint:
+                for k in range(len(steps_cols)):
+                    conf[k] = [g[f"steps_module_{k}_mode_{j}"].sum() for j in range(n_modes)]
+            for mode, gm in g.groupby("true_mode") if not joint else ():
                 conf[:, int(mode)] = gm[steps_cols].to_numpy().sum(axis=0)
             accs.append(_matched_from_confusion(conf))
             live.append(int((conf.sum(axis=1) > 0).sum()))

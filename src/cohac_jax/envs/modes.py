@@ -1,4 +1,4 @@
-"""Mode schedules: which hidden mode is active in each training episode."""
+"""Mode schedules: which hidden mode is active in each training episode, or at each primitive step (`switch_step`)."""
 
 from __future__ import annotations
 
@@ -37,3 +37,13 @@ def mode_schedule(key: jax.Array, n_episodes: int, switch_every: int, n_modes: i
 def mode_at(episode: jax.Array, blocks: jax.Array, switch_every: int) -> jax.Array:
     """Mode of a (traced) episode index given the per-block mode ids."""
     return blocks[jnp.minimum(episode // switch_every, blocks.shape[0] - 1)]
+
+
+def switch_step(key: jax.Array, mode: jax.Array, n_modes: int, switch_steps: int, order: str = "cyclic") -> jax.Array:
+    """The mode after one primitive step of the in-episode process (`EnvConfig.switch_steps`): with probability
+    1 / switch_steps it changes, to the next mode (cyclic) or to one drawn uniformly among the others (random), so
+    the intervals are geometric with mean `switch_steps` steps. Pure; `mode` a traced int scalar."""
+    k_flip, k_to = jax.random.split(key)
+    flip = jax.random.uniform(k_flip) < 1.0 / switch_steps
+    step = 1 if order == "cyclic" else jax.random.randint(k_to, (), 1, n_modes)
+    return jnp.where(flip, (mode + step) % n_modes, mode).astype(jnp.int32)

@@ -140,6 +140,8 @@ class BraxExperimentConfig(_Base):
             _fail("ProtocolConfig", "episodes", p.episodes, f"a multiple of test_every = {p.test_every} (Brax agent)")
         if self.env.n_modes > 1 and self.env.switch_every % n:
             _fail("EnvConfig", "switch_every", self.env.switch_every, f"a multiple of brax.num_envs = {n}")
+        if self.env.switch_steps:  # `envs.brax_env` switches between an env's episodes only
+            _fail("EnvConfig", "switch_steps", self.env.switch_steps, f"0 for the Brax agent '{self.agent}'")
         per_test = self.steps_per_test
         if per_test % n:
             _fail("BraxConfig", "num_envs", n, f"a divisor of test_every * max_actions = {per_test}")

@@ -22,6 +22,7 @@ their inputs are here, the host loop (`run`) is in `experiment.loop`.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from functools import partial
 from typing import Any
@@ -40,6 +41,7 @@ from cohac_jax.envs.modes import mode_schedule
 from cohac_jax.experiment.agents import Agent, make_agent
 from cohac_jax.experiment.config import ExperimentConfig, ProtocolConfig
 from cohac_jax.hac import structure
+from cohac_jax.hac.acting import StepSwitch
 from cohac_jax.hac.episode import test_episode, train_episode
 from cohac_jax.hac.structure import TrainState
 
@@ -172,7 +174,11 @@ def build_agent(cfg: ExperimentConfig) -> Agent:
     hyper-parameters never reach it and changing them never recompiles."""
     s = cfg.static_config()
     env = make_env(s.env.name, s.env.max_actions, s.env.physics)
-    return make_agent(s.agent, env, s.hac, s.detector, s.env.n_modes, s.moduled_level)
+    agent = make_agent(s.agent, env, s.hac, s.detector, s.env.n_modes, s.moduled_level)
+    if s.env.switch_steps:  # the mode switches at primitive training steps
+        switch = StepSwitch(s.env.table, s.env.n_modes, s.env.switch_steps, s.env.schedule)
+        agent = dataclasses.replace(agent, wiring=dataclasses.replace(agent.wiring, switch=switch))
+    return agent
 
 
 def run_hypers(cfg: ExperimentConfig) -> tuple[structure.HacHyper, detector_config.DetectorHyper | C.CusumHyper]:
@@ -188,7 +194,10 @@ def run_hypers(cfg: ExperimentConfig) -> tuple[structure.HacHyper, detector_conf
 def init_state(agent: Agent, cfg: ExperimentConfig) -> TrainState:
     """Every run's initial state: networks from its seed, hyper-parameters from its setting."""
     hac_hp, det_hp = run_hypers(cfg)
-    return _init_runs(agent, jnp.asarray(cfg.run_seeds), hac_hp, det_hp)
+    state = _init_runs(agent, jnp.asarray(cfg.run_seeds), hac_hp, det_hp)
+    if agent.wiring.switch is not None:  # switches at steps: the first episode's mode, then wherever a run is
+        state = state.replace(env_mode=jnp.asarray(training_modes(cfg)[:, 0], jnp.int32))
+    return state
 
 
 # jit (compiled once per agent and run count): every leaf gets its own buffer (eager vmap can alias equal

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from dataclasses import dataclass
 from functools import partial
 from typing import Any, Protocol
 
@@ -9,7 +11,9 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from cohac_jax.envs.base import within
+from cohac_jax.envs.base import mode_params, within
+from cohac_jax.envs.mode_table import ModeTable
+from cohac_jax.envs.modes import switch_step
 from cohac_jax.hac.structure import AgentState, Hac, HacHyper
 
 Array = jax.Array
@@ -315,6 +319,18 @@ def _where_runs(mask: Array, new: PyTree, old: PyTree) -> PyTree:
     return jax.tree_util.tree_map(lambda n, o: jnp.where(mask.reshape((-1,) + (1,) * (n.ndim - 1)), n, o), new, old)
 
 
+@dataclass(frozen=True)
+class StepSwitch:
+    """The mode switching at primitive steps inside an episode (`EnvConfig.switch_steps`; static): each step of a
+    running episode switches its mode with probability 1 / `switch_steps`, in the order `order`, and the env's
+    parameters follow at the next step (the batched parameter swap, per step)."""
+
+    mode_set: str | ModeTable
+    n_modes: int
+    switch_steps: int
+    order: str = "cyclic"
+
+
 @struct.dataclass
 class Episode:
     core: Core  # final per-run episode state (steps, success, n_rows, ...)
@@ -323,6 +339,11 @@ class Episode:
     usage: Array  # (runs, n_modules) primitive steps the moduled level spent in each module
     windows: PyTree  # per-run log of the detector windows closed in this episode (None without one)
     n_windows: Array  # (runs,)
+    # with a `StepSwitch` (else None): the mode each run ends in (runs,), its switches (runs,), and the steps of
+    # each module in each true mode (runs, n_modules, n_modes)
+    mode: Array | None = None
+    switches: Array | None = None
+    usage_modes: Array | None = None
 
 
 def collect(
@@ -338,6 +359,9 @@ def collect(
     moduled_level: int = 0,
     learn_tracker: bool = True,
     n_envs: int = 1,
+    switch: StepSwitch | None = None,
+    mode: Array | None = None,
+    inputs_of: Callable[[Array], tuple[Array, Array]] | None = None,
 ) -> Episode:
     """Run one episode for every run of the batch (leading axis of all inputs).
 
@@ -351,6 +375,10 @@ def collect(
     the loop: the window update runs under a batch-level `cond`, so it costs nothing on steps where
     no run's window is full. Without `learn_tracker` a tracker that `judges_in_tests` closes them with its
     verdict alone (a switch; nothing learns).
+
+    `switch` (one episode per run): the mode changes at primitive steps, starting from `mode` (runs,) (whose
+    parameters `env_params` must be); `inputs_of(mode)` gives the (modules, context) that follow the true mode
+    (the oracle's module, the one-hot input), and each closed window records the true mode at its close.
     """
     runs = key.shape[0]  # episodes in the batch (runs x n_envs)
     n_runs = runs // n_envs
@@ -371,6 +399,17 @@ def collect(
     else:
         windows = None
     tkeys = jax.vmap(lambda k: jax.random.fold_in(k, 1))(lead(key))
+    if switch is not None:
+        if n_envs != 1:
+            raise ValueError("collect: switches at primitive steps need one episode per run (n_envs = 1)")
+        table = hac.env.mode_table(switch.mode_set)
+        skeys = jax.vmap(lambda k: jax.random.fold_in(k, 2))(key)
+        # (mode, env params, switches, module x mode steps): the mode process of every run
+        sw = (mode, env_params, jnp.zeros((runs,), jnp.int32), jnp.zeros((runs, n_mod, switch.n_modes), jnp.int32))
+        if windows is not None:
+            windows = {**windows, "true_mode": jnp.zeros(jax.tree_util.tree_leaves(windows)[0].shape[:2], jnp.int32)}
+    else:
+        sw = None
     # a test episode of the action test: its windows fill and close with the verdict alone (`Tracker.judge`)
     judging = tracker is not None and not learn_tracker and getattr(tracker, "judges_in_tests", False)
 
@@ -380,11 +419,26 @@ def collect(
         return modules.at[:, moduled_level].set(jnp.repeat(jax.vmap(tracker.active)(ts), n_envs, axis=0))
 
     def one_step(carry):
-        core, rows, ts, usage, windows, n_windows, it = carry
+        core, rows, ts, usage, windows, n_windows, it, sw = carry
         running = ~core.done
-        mods = current_modules(ts)
+        params, ctx, mods = env_params, context, current_modules(ts)
+        if sw is not None:
+            m_now, params, n_sw, u_modes = sw
+            follow_mods, ctx = inputs_of(m_now)
+            mods = follow_mods if tracker is None else mods  # a detector chooses its own module
+            u_modes = u_modes + (
+                jax.nn.one_hot(mods[:, moduled_level], n_mod, dtype=jnp.int32)[:, :, None]
+                * jax.nn.one_hot(m_now, switch.n_modes, dtype=jnp.int32)[:, None, :]
+                * running[:, None, None]
+            )
         usage = usage + jax.nn.one_hot(mods[:, moduled_level], n_mod, dtype=jnp.int32) * running[:, None]
-        core, rows, (o, a, o2) = jax.vmap(lambda *x: step(hac, *x, train))(agent, env_params, mods, context, core, rows)
+        core, rows, (o, a, o2) = jax.vmap(lambda *x: step(hac, *x, train))(agent, params, mods, ctx, core, rows)
+        if sw is not None:  # the mode of the next step: a running episode may switch
+            ks = jax.vmap(lambda k: jax.random.fold_in(k, it))(skeys)
+            nxt = jax.vmap(lambda k, m: switch_step(k, m, switch.n_modes, switch.switch_steps, switch.order))(ks, m_now)
+            nxt = jnp.where(running & ~core.done, nxt, m_now)
+            n_sw = n_sw + (nxt != m_now).astype(jnp.int32)
+            sw = (nxt, jax.vmap(lambda m: mode_params(table, m))(nxt), n_sw, u_modes)
         if tracker is not None:
             ts = jax.vmap(lambda *x: tracker.observe(*x, record=learn_tracker or judging))(
                 ts, lead(o), lead(a), lead(o2), lead(running)
@@ -392,17 +446,22 @@ def collect(
             if learn_tracker:
                 full = jax.vmap(tracker.window_full)(ts)
                 ts, windows, n_windows = jax.lax.cond(
-                    jnp.any(full), partial(close_windows, full, it), lambda args: args, (ts, windows, n_windows)
+                    jnp.any(full),
+                    partial(close_windows, full, it, None if sw is None else m_now),
+                    lambda args: args,
+                    (ts, windows, n_windows),
                 )
             elif judging:
                 ts = judge_windows(jax.vmap(tracker.window_full)(ts), ts)
-        return core, rows, ts, usage, windows, n_windows, it + 1
+        return core, rows, ts, usage, windows, n_windows, it + 1, sw
 
-    def close_windows(full, it, args):
+    def close_windows(full, it, true_mode, args):
         ts, windows, n_windows = args
         ks = jax.vmap(lambda k: jax.random.fold_in(k, it))(tkeys)
         ts = _where_runs(full, jax.vmap(tracker.update)(ts, ks), ts)
         rec = jax.vmap(tracker.window_record)(ts)
+        if true_mode is not None:  # switches inside episodes: the true mode at the window's close
+            rec = {**rec, "true_mode": true_mode}
         idx = jnp.where(full, n_windows, windows_cap)
         windows = jax.tree_util.tree_map(
             lambda w, r: jax.vmap(lambda wi, ri, ii: wi.at[ii].set(ri, mode="drop"))(w, r, idx),
@@ -424,16 +483,21 @@ def collect(
         return carry
 
     windows_cap = 0 if windows is None else jax.tree_util.tree_leaves(windows)[0].shape[1]
-    init = (core, rows, tracker_state, usage, windows, jnp.zeros((n_runs,), jnp.int32), jnp.zeros((), jnp.int32))
-    core, rows, ts, usage, windows, n_windows, it = jax.lax.while_loop(lambda c: jnp.any(~c[0].done), body, init)
+    init = (core, rows, tracker_state, usage, windows, jnp.zeros((n_runs,), jnp.int32), jnp.zeros((), jnp.int32), sw)
+    core, rows, ts, usage, windows, n_windows, it, sw = jax.lax.while_loop(lambda c: jnp.any(~c[0].done), body, init)
     if tracker is not None and learn_tracker and getattr(tracker, "closes_at_episode_end", False):
         # detector hook (`DetectorConfig.close_at_episode_end`): the episode's partial window closes at its end
         pending = jax.vmap(tracker.window_pending)(ts)
         ts, windows, n_windows = jax.lax.cond(
-            jnp.any(pending), partial(close_windows, pending, it), lambda args: args, (ts, windows, n_windows)
+            jnp.any(pending),
+            partial(close_windows, pending, it, None if sw is None else sw[0]),
+            lambda args: args,
+            (ts, windows, n_windows),
         )
     if judging and tracker.closes_at_episode_end:
         ts = judge_windows(jax.vmap(tracker.window_pending)(ts), ts)
     if train:
         rows = tuple(_unpack_rows(hac, i, r) for i, r in enumerate(rows))
+    if sw is not None:
+        return Episode(core, rows, ts, usage, windows, n_windows, sw[0], sw[2], sw[3])
     return Episode(core, rows, ts, usage, windows, n_windows)

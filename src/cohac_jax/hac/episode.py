@@ -33,6 +33,7 @@ from cohac_jax.envs import make_env
 from cohac_jax.envs.base import mode_params, within
 from cohac_jax.hac.acting import (
     Rows,
+    StepSwitch,
     Tracker,
     collect,
 )
@@ -68,6 +69,7 @@ class Wiring:
     oracle: bool = False  # the true mode chooses the moduled level's module
     onehot_levels: tuple[int, ...] = ()  # levels whose input gets a one-hot of the true mode
     n_modes: int = 1
+    switch: StepSwitch | None = None  # the mode switches at primitive training steps (`EnvConfig.switch_steps`)
 
 
 def _inputs(hac: Hac, wiring: Wiring, true_mode: Array):
@@ -87,8 +89,14 @@ def train_episode(hac: Hac, wiring: Wiring, state: TrainState, env_params: PyTre
 
     `n_envs` episodes per run are collected side by side (same mode, `true_mode` (runs,)), all stored, then
     `n_envs * updates_per_episode` updates: the updates per collected episode are unchanged. Metrics have
-    leaves (runs, ...) for one episode per run, (runs, n_envs, ...) for more."""
+    leaves (runs, ...) for one episode per run, (runs, n_envs, ...) for more.
+
+    With `wiring.switch` the episode starts in `state.env_mode` (not `true_mode`, the episode schedule's) and the
+    mode may switch at its steps; `true_mode` in the metrics is then the mode it started in."""
     runs, N = true_mode.shape[0], n_envs
+    if wiring.switch is not None:
+        true_mode = state.env_mode
+        env_params = jax.vmap(lambda m: mode_params(hac.env.mode_table(wiring.switch.mode_set), m))(true_mode)
     keys = jax.vmap(lambda k: jax.random.split(k, 4))(state.key)
     spread = lambda tree: jax.tree_util.tree_map(lambda x: jnp.repeat(x, N, axis=0), tree)
     if N == 1:
@@ -110,6 +118,9 @@ def train_episode(hac: Hac, wiring: Wiring, state: TrainState, env_params: PyTre
         state.tracker,
         wiring.moduled_level,
         n_envs=N,
+        switch=wiring.switch,
+        mode=true_mode,
+        inputs_of=partial(_inputs, hac, wiring),
     )
     core, rows = ep.core, ep.rows
     # per run: (N, ...) episodes
@@ -144,6 +155,9 @@ def train_episode(hac: Hac, wiring: Wiring, state: TrainState, env_params: PyTre
         **{f"reached_{i}": per_ep(_subgoal_hit_rate(hac, i, rows[i], core.n_rows[:, i])) for i in range(1, hac.L)},
         **{k: per_run_rep(v) for k, v in losses.items()},
     }
+    if wiring.switch is not None:
+        metrics["switches"] = per_ep(ep.switches)
+        metrics["usage_modes"] = per_ep(ep.usage_modes)
     if wiring.tracker is not None:
         # the detector follows each run's first episode: its windows are logged with that episode
         first = lambda x: jnp.zeros((runs, N, *x.shape[1:]), x.dtype).at[:, 0].set(x)
@@ -152,6 +166,8 @@ def train_episode(hac: Hac, wiring: Wiring, state: TrainState, env_params: PyTre
     if N == 1:
         metrics = jax.tree_util.tree_map(lambda x: x[:, 0], metrics)
     new = state.replace(agent=agent, tracker=ep.tracker, key=keys[:, 3], episode=state.episode + N)
+    if wiring.switch is not None:
+        new = new.replace(env_mode=ep.mode)
     return new, metrics
 
 

@@ -187,6 +187,7 @@ class TrainState:
     key: Array
     episode: Array  # training episodes done
     tracker: PyTree = None  # context-detector state (None without one)
+    env_mode: PyTree = None  # the mode a run's next training episode starts in (switches at steps; else None)
 
 
 def init_agent(hac: Hac, key: Array) -> AgentState:

@@ -28,7 +28,7 @@ Data flows results -> figure: each module imports only those listed above it.
 * `data`: results found in a preset and loaded; the config fields and labels the figures read.
 * `style`: agents' names and colours, a curve with its band, a figure's creation and atomic save.
 * `modes`: the global-step axis and mode traces (5.7, 5.10).
-* `success`: test success and length over training (5.3, 5.4, 5.6, 5.8, 5.9, 5.14, generic, baselines).
+* `success`: test success and length over training (5.3, 5.4, 5.6, 5.8, 5.9, 5.14, generic, per mode, baselines).
 * `forgetting`: training-episode length with the mode changes marked (5.5).
 * `detector`: window loss and live modules (5.11, 5.12, 5.13).
 * `plots.step_figure`: the step-based comparison with Brax's agents (the baselines figure).
@@ -47,7 +47,17 @@ from cohac_jax.plots.data import _groups
 from cohac_jax.plots.detector import fig_5_11, fig_5_12, fig_5_13
 from cohac_jax.plots.forgetting import fig_5_5
 from cohac_jax.plots.modes import fig_5_7, fig_5_10
-from cohac_jax.plots.success import _fig_baselines, fig_5_3, fig_5_4, fig_5_6, fig_5_8, fig_5_9, fig_5_14, fig_generic
+from cohac_jax.plots.success import (
+    _fig_baselines,
+    fig_5_3,
+    fig_5_4,
+    fig_5_6,
+    fig_5_8,
+    fig_5_9,
+    fig_5_14,
+    fig_generic,
+    fig_per_mode,
+)
 
 log = logging.getLogger(__name__)
 
@@ -67,6 +77,7 @@ __all__ = [
     "fig_5_13",
     "fig_5_14",
     "fig_generic",
+    "fig_per_mode",
 ]
 
 
@@ -88,6 +99,7 @@ FIGURES: dict[str, Callable[..., str]] = {
     "5.13": fig_5_13,
     "5.14": fig_5_14,
     "baselines": _fig_baselines,
+    "per_mode": fig_per_mode,  # every agent of a preset, success per mode (the switch-step preset)
 }
 
 
@@ -97,7 +109,10 @@ def _figure_key(fid: Any) -> str | None:
     for p in ("figure", "fig"):
         if s.startswith(p):
             s = s[len(p) :]
-    s = s.strip("_-. ").replace("_", ".").replace("-", ".")
+    s = s.strip("_-. ")
+    if s in FIGURES:  # a named figure ('per_mode', 'baselines')
+        return s
+    s = s.replace("_", ".").replace("-", ".")
     return s if s in FIGURES else None
 
 

@@ -42,7 +42,8 @@ def global_steps(train: pd.DataFrame, run: int = 0) -> pd.DataFrame:
     if a:
         out["active_module"] = df[a].to_numpy(np.int64)
     else:
-        steps = sorted((c for c in df.columns if c.startswith("steps_module_")), key=lambda c: int(c.rsplit("_", 1)[1]))
+        steps = [c for c in df.columns if c.startswith("steps_module_") and "_mode_" not in c]  # not module x mode
+        steps = sorted(steps, key=lambda c: int(c.rsplit("_", 1)[1]))
         if steps:
             out["active_module"] = df[steps].to_numpy().argmax(axis=1)
     return out.reset_index(drop=True)
@@ -125,6 +126,11 @@ def trace_segments(
             i_ep = np.searchsorted(eps["start"].to_numpy(), starts, side="right") - 1
             true = eps["true_mode"].to_numpy()[i_ep]
             i_w = np.searchsorted(ends, starts, side="right") - 1
+            t = col(w, "true_mode")
+            if col(train, "switches") and t and len(ends):
+                # modes that switch inside episodes: a span takes the true mode its next window recorded at its close
+                w_true = w[t].to_numpy(np.int64)[keep]
+                true = np.where(i_w + 1 < len(ends), w_true[np.clip(i_w + 1, 0, len(ends) - 1)], true)
             mod = np.where(i_w >= 0, act[np.clip(i_w, 0, None)], 0)
         else:
             size = window or 1

@@ -17,6 +17,7 @@ from cohac_jax import metrics as M
 DISPLAY: dict[str, str] = {
     "cohac": "CoHAC",
     "cohac_action": "CoHAC, default detector (action test)",
+    "cohac_cusum": "CoHAC, CUSUM detector",
     "hac": "HAC",
     "ddpg": "Adapted DDPG",
     "flat_cohac": "Flat CoHAC",
@@ -36,6 +37,7 @@ DISPLAY: dict[str, str] = {
 _PALETTE = {
     "cohac": "tab:blue",
     "cohac_action": "navy",
+    "cohac_cusum": "tab:green",
     "hac": "tab:orange",
     "ddpg": "tab:green",
     "flat_cohac": "tab:red",

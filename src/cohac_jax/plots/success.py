@@ -152,6 +152,16 @@ def fig_5_8(preset: Source, out: str | os.PathLike, stat: str = "mean") -> str:
 def fig_5_9(preset: Source, out: str | os.PathLike, stat: str = "mean") -> str:
     """3-mode pendulum, cohac vs oracle: success overall and episode length (top), success per mode (bottom)."""
     pick = Pick(preset, _VS_ORACLE, "5.9", optional=(ACTION[0],))
+    return _per_mode(pick, out, "Figure 5.9: CoHAC vs perfect context detector", stat)
+
+
+def fig_per_mode(preset: Source, out: str | os.PathLike, stat: str = "mean") -> str:
+    """Every agent of a preset: success overall and episode length (top), success per mode (bottom)."""
+    found = discover(preset)
+    return _per_mode(Pick(found, [(k, ()) for k in found], "per-mode"), out, "Test success per mode", stat)
+
+
+def _per_mode(pick: Pick, out, title: str, stat: str) -> str:
     cfg = pick.any_config()
     n = max([_n_modes(r["config"] or cfg, r) for r in pick.runs.values()] or [_n_modes(cfg)])
     fig = Figure(figsize=(max(11.2, 4.0 * n), 8.4), dpi=110, layout="constrained")
@@ -166,7 +176,7 @@ def fig_5_9(preset: Source, out: str | os.PathLike, stat: str = "mean") -> str:
     for m in range(n):
         success_over_training(b[m], pick.runs, mode=m, stat=stat, legend=m == 0)
         _panel(b[m], chr(ord("c") + m), f"Success rate in {mode_label(cfg, m)}")
-    return _save(fig, out, f"Figure 5.9: CoHAC vs perfect context detector: {env_title(cfg, n)}", pick.missing)
+    return _save(fig, out, f"{title}: {env_title(cfg, n)}", pick.missing)
 
 
 def fig_5_14(preset: Source, out: str | os.PathLike, stat: str = "mean") -> str:

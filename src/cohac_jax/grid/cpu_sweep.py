@@ -78,11 +78,12 @@ def _figure_order(name: str) -> tuple:
 
 
 def cpu_presets() -> list[str]:
-    """The grid's presets: the `-cpu` presets whose every run is on the pendulum, in figure order."""
+    """The grid's presets: the `-cpu` presets whose every run is on the pendulum under the thesis's protocol (modes
+    switching between episodes: not `switch-step-cpu`, whose record is its own), in figure order."""
     from cohac_jax.experiment import presets
 
     def on_the_pendulum(name: str) -> bool:
-        return all(cfg.env.name == "pendulum" for _, cfg in presets.get(name).runs)
+        return all(cfg.env.name == "pendulum" and not cfg.env.switch_steps for _, cfg in presets.get(name).runs)
 
     return sorted((n for n in presets.names() if n.endswith(SUFFIX) and on_the_pendulum(n)), key=_figure_order)
 

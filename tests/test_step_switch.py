@@ -16,6 +16,7 @@ from cohac_jax.detector.config import DetectorConfig
 from cohac_jax.envs.modes import switch_step
 from cohac_jax.experiment import loop
 from cohac_jax.experiment.config import ExperimentConfig, ProtocolConfig
+from cohac_jax.plots.modes import trace_segments
 
 TINY_HAC = HacConfig(levels=2, horizon=6, hidden=(16,), batch_size=32, updates_per_episode=2, buffer_episodes=3)
 
@@ -94,7 +95,7 @@ def test_modes_switch_inside_episodes_and_carry_over(agent, tmp_path):
         assert out["summary"]["detector_matched_accuracy"]["mean"] == 1.0
     else:  # each window records the true mode at its close
         assert set(out["windows"]["true_mode"]) == {0, 1}
-        # the preset's figures: success per mode of every agent, the trace on the windows' own true modes
-        for fid in ("per_mode", "5.7"):
-            path = P.FIGURES[fid](str(tmp_path), tmp_path / f"{fid}.png")
-            assert os.path.getsize(path) > 5_000
+        # the preset's figure: success per mode of every agent; a mode trace is refused, not drawn wrong
+        assert os.path.getsize(P.FIGURES["per_mode"](str(tmp_path), tmp_path / "per_mode.png")) > 5_000
+        with pytest.raises(ValueError, match="no per-step true mode"):
+            trace_segments(str(tmp_path / agent))

@@ -83,6 +83,14 @@ def _match(pred: np.ndarray, true: np.ndarray, weight: np.ndarray, n_modes: int)
     return {int(i): int(j) for i, j in zip(rows, cols, strict=True) if conf[i, j] > 0}
 
 
+# a trace draws the true mode span by span; with switches inside episodes the tables hold it per episode start and
+# per window close only, and a trace of those would misplace every switch by up to a window
+_NO_STEP_TRUTH = (
+    "the modes switch inside episodes and no per-step true mode is recorded; the matched accuracy (from the module x "
+    "mode step counts) is exact"
+)
+
+
 def trace_segments(
     data: Any, run: int = 0, train: pd.DataFrame | None = None, window: int | None = None, n_modes: int | None = None
 ) -> tuple[pd.DataFrame, dict[int, int]]:
@@ -98,6 +106,10 @@ def trace_segments(
     `predicted` is the matched mode, or n_modes + j for the j-th unmatched module; segments of unknown
     true mode (-1) are never `wrong`."""
     windows = None
+    if isinstance(data, pd.DataFrame) and col(data, "switches"):
+        train = data
+    if train is not None and col(train, "switches"):
+        raise ValueError(_NO_STEP_TRUTH)
     if isinstance(data, pd.DataFrame):
         if col(data, "active") and not col(data, "length"):
             windows = data
@@ -109,6 +121,8 @@ def trace_segments(
             raise ValueError("no results to trace")
         window = window or window_size(res["config"])
         train = res["train"] if train is None else train
+        if col(train, "switches"):
+            raise ValueError(_NO_STEP_TRUTH)
         if len(res["windows"]) and col(res["windows"], "active"):
             windows = res["windows"]
     if windows is not None:
@@ -126,11 +140,6 @@ def trace_segments(
             i_ep = np.searchsorted(eps["start"].to_numpy(), starts, side="right") - 1
             true = eps["true_mode"].to_numpy()[i_ep]
             i_w = np.searchsorted(ends, starts, side="right") - 1
-            t = col(w, "true_mode")
-            if col(train, "switches") and t and len(ends):
-                # modes that switch inside episodes: a span takes the true mode its next window recorded at its close
-                w_true = w[t].to_numpy(np.int64)[keep]
-                true = np.where(i_w + 1 < len(ends), w_true[np.clip(i_w + 1, 0, len(ends) - 1)], true)
             mod = np.where(i_w >= 0, act[np.clip(i_w, 0, None)], 0)
         else:
             size = window or 1
@@ -232,7 +241,15 @@ def mode_trace(
     return {"accuracy": acc, "mapping": mapping, "segments": seg}
 
 
-def _trace_figure(preset: Source, out, figure: str, title: str, agent_candidates: Sequence[str], run: int) -> str:
+def _trace_figure(
+    preset: Source,
+    out,
+    figure: str,
+    title: str,
+    agent_candidates: Sequence[str],
+    run: int,
+    span: tuple[float, float] | None = None,
+) -> str:
     pick = Pick(preset, [(agent_candidates[0], agent_candidates[1:])], figure)
     fig, axes = _new(1, 1, width=11.0, height=3.8)
     res = next(iter(pick.runs.values()), None)
@@ -241,16 +258,18 @@ def _trace_figure(preset: Source, out, figure: str, title: str, agent_candidates
         return _save(fig, out, title, pick.missing)
     cfg = res["config"]
     mode_trace(axes[0, 0], res, run=run, n_modes=_n_modes(cfg, res))
+    if span is not None:  # a stretch of the run (the accuracy in the title stays the whole run's)
+        axes[0, 0].set_xlim(*span)
     return _save(
         fig, out, f"{title}: {_display(agent_candidates[0])}, {env_title(cfg, _n_modes(cfg, res))}", pick.missing
     )
 
 
-def fig_5_7(preset: Source, out: str | os.PathLike, run: int = 0) -> str:
-    """Predicted vs true mode over one CoHAC run (pendulum, 2 modes)."""
-    return _trace_figure(preset, out, "5.7", "Figure 5.7: predicted vs true mode", ("cohac",), run)
+def fig_5_7(preset: Source, out: str | os.PathLike, run: int = 0, span: tuple[float, float] | None = None) -> str:
+    """Predicted vs true mode over one CoHAC run (pendulum, 2 modes); `span`: only those global steps."""
+    return _trace_figure(preset, out, "5.7", "Figure 5.7: predicted vs true mode", ("cohac",), run, span)
 
 
-def fig_5_10(preset: Source, out: str | os.PathLike, run: int = 0) -> str:
-    """Predicted vs true mode over one CoHAC run (pendulum, 3 modes)."""
-    return _trace_figure(preset, out, "5.10", "Figure 5.10: predicted vs true mode", ("cohac",), run)
+def fig_5_10(preset: Source, out: str | os.PathLike, run: int = 0, span: tuple[float, float] | None = None) -> str:
+    """Predicted vs true mode over one CoHAC run (pendulum, 3 modes); `span`: only those global steps."""
+    return _trace_figure(preset, out, "5.10", "Figure 5.10: predicted vs true mode", ("cohac",), run, span)

@@ -250,8 +250,9 @@ def summarize_frames(tests: pd.DataFrame, train: pd.DataFrame, windows: pd.DataF
             if joint:
                 for k in range(len(steps_cols)):
                     conf[k] = [g[f"steps_module_{k}_mode_{j}"].sum() for j in range(n_modes)]
-            for mode, gm in g.groupby("true_mode") if not joint else ():
-                conf[:, int(mode)] = gm[steps_cols].to_numpy().sum(axis=0)
+            else:  # one mode per episode
+                for mode, gm in g.groupby("true_mode"):
+                    conf[:, int(mode)] = gm[steps_cols].to_numpy().sum(axis=0)
             accs.append(_matched_from_confusion(conf))
             live.append(int((conf.sum(axis=1) > 0).sum()))
         out["detector_matched_accuracy"] = {"mean": float(np.mean(accs)), "per_seed": [round(a, 4) for a in accs]}

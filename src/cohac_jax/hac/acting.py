@@ -376,9 +376,10 @@ def collect(
     no run's window is full. Without `learn_tracker` a tracker that `judges_in_tests` closes them with its
     verdict alone (a switch; nothing learns).
 
-    `switch` (one episode per run): the mode changes at primitive steps, starting from `mode` (runs,) (whose
-    parameters `env_params` must be); `inputs_of(mode)` gives the (modules, context) that follow the true mode
-    (the oracle's module, the one-hot input), and each closed window records the true mode at its close.
+    `switch` (one episode per run): the mode changes at primitive steps, starting from `mode` (runs,), whose
+    parameters `env_params` must be (the reset reads them; each step derives its mode's); `inputs_of(mode)` gives
+    the (modules, context) that follow the true mode (the oracle's module, the one-hot input), and each closed
+    window records the true mode at its close.
     """
     runs = key.shape[0]  # episodes in the batch (runs x n_envs)
     n_runs = runs // n_envs
@@ -404,8 +405,8 @@ def collect(
             raise ValueError("collect: switches at primitive steps need one episode per run (n_envs = 1)")
         table = hac.env.mode_table(switch.mode_set)
         skeys = jax.vmap(lambda k: jax.random.fold_in(k, 2))(key)
-        # (mode, env params, switches, module x mode steps): the mode process of every run
-        sw = (mode, env_params, jnp.zeros((runs,), jnp.int32), jnp.zeros((runs, n_mod, switch.n_modes), jnp.int32))
+        # (mode, switches, module x mode steps): the mode process of every run; its env parameters are derived per step
+        sw = (mode, jnp.zeros((runs,), jnp.int32), jnp.zeros((runs, n_mod, switch.n_modes), jnp.int32))
         if windows is not None:
             windows = {**windows, "true_mode": jnp.zeros(jax.tree_util.tree_leaves(windows)[0].shape[:2], jnp.int32)}
     else:
@@ -423,7 +424,8 @@ def collect(
         running = ~core.done
         params, ctx, mods = env_params, context, current_modules(ts)
         if sw is not None:
-            m_now, params, n_sw, u_modes = sw
+            m_now, n_sw, u_modes = sw
+            params = jax.vmap(lambda m: mode_params(table, m))(m_now)
             follow_mods, ctx = inputs_of(m_now)
             mods = follow_mods if tracker is None else mods  # a detector chooses its own module
             u_modes = u_modes + (
@@ -438,7 +440,7 @@ def collect(
             nxt = jax.vmap(lambda k, m: switch_step(k, m, switch.n_modes, switch.switch_steps, switch.order))(ks, m_now)
             nxt = jnp.where(running & ~core.done, nxt, m_now)
             n_sw = n_sw + (nxt != m_now).astype(jnp.int32)
-            sw = (nxt, jax.vmap(lambda m: mode_params(table, m))(nxt), n_sw, u_modes)
+            sw = (nxt, n_sw, u_modes)
         if tracker is not None:
             ts = jax.vmap(lambda *x: tracker.observe(*x, record=learn_tracker or judging))(
                 ts, lead(o), lead(a), lead(o2), lead(running)
@@ -499,5 +501,5 @@ def collect(
     if train:
         rows = tuple(_unpack_rows(hac, i, r) for i, r in enumerate(rows))
     if sw is not None:
-        return Episode(core, rows, ts, usage, windows, n_windows, sw[0], sw[2], sw[3])
+        return Episode(core, rows, ts, usage, windows, n_windows, *sw)
     return Episode(core, rows, ts, usage, windows, n_windows)

@@ -106,10 +106,6 @@ def trace_segments(
     `predicted` is the matched mode, or n_modes + j for the j-th unmatched module; segments of unknown
     true mode (-1) are never `wrong`."""
     windows = None
-    if isinstance(data, pd.DataFrame) and col(data, "switches"):
-        train = data
-    if train is not None and col(train, "switches"):
-        raise ValueError(_NO_STEP_TRUTH)
     if isinstance(data, pd.DataFrame):
         if col(data, "active") and not col(data, "length"):
             windows = data
@@ -121,10 +117,10 @@ def trace_segments(
             raise ValueError("no results to trace")
         window = window or window_size(res["config"])
         train = res["train"] if train is None else train
-        if col(train, "switches"):
-            raise ValueError(_NO_STEP_TRUTH)
         if len(res["windows"]) and col(res["windows"], "active"):
             windows = res["windows"]
+    if train is not None and col(train, "switches"):
+        raise ValueError(_NO_STEP_TRUTH)
     if windows is not None:
         r = col(windows, "run")
         w = windows if r is None else windows[windows[r] == run]
@@ -241,15 +237,7 @@ def mode_trace(
     return {"accuracy": acc, "mapping": mapping, "segments": seg}
 
 
-def _trace_figure(
-    preset: Source,
-    out,
-    figure: str,
-    title: str,
-    agent_candidates: Sequence[str],
-    run: int,
-    span: tuple[float, float] | None = None,
-) -> str:
+def _trace_figure(preset: Source, out, figure: str, title: str, agent_candidates: Sequence[str], run: int) -> str:
     pick = Pick(preset, [(agent_candidates[0], agent_candidates[1:])], figure)
     fig, axes = _new(1, 1, width=11.0, height=3.8)
     res = next(iter(pick.runs.values()), None)
@@ -258,18 +246,16 @@ def _trace_figure(
         return _save(fig, out, title, pick.missing)
     cfg = res["config"]
     mode_trace(axes[0, 0], res, run=run, n_modes=_n_modes(cfg, res))
-    if span is not None:  # a stretch of the run (the accuracy in the title stays the whole run's)
-        axes[0, 0].set_xlim(*span)
     return _save(
         fig, out, f"{title}: {_display(agent_candidates[0])}, {env_title(cfg, _n_modes(cfg, res))}", pick.missing
     )
 
 
-def fig_5_7(preset: Source, out: str | os.PathLike, run: int = 0, span: tuple[float, float] | None = None) -> str:
-    """Predicted vs true mode over one CoHAC run (pendulum, 2 modes); `span`: only those global steps."""
-    return _trace_figure(preset, out, "5.7", "Figure 5.7: predicted vs true mode", ("cohac",), run, span)
+def fig_5_7(preset: Source, out: str | os.PathLike, run: int = 0) -> str:
+    """Predicted vs true mode over one CoHAC run (pendulum, 2 modes)."""
+    return _trace_figure(preset, out, "5.7", "Figure 5.7: predicted vs true mode", ("cohac",), run)
 
 
-def fig_5_10(preset: Source, out: str | os.PathLike, run: int = 0, span: tuple[float, float] | None = None) -> str:
-    """Predicted vs true mode over one CoHAC run (pendulum, 3 modes); `span`: only those global steps."""
-    return _trace_figure(preset, out, "5.10", "Figure 5.10: predicted vs true mode", ("cohac",), run, span)
+def fig_5_10(preset: Source, out: str | os.PathLike, run: int = 0) -> str:
+    """Predicted vs true mode over one CoHAC run (pendulum, 3 modes)."""
+    return _trace_figure(preset, out, "5.10", "Figure 5.10: predicted vs true mode", ("cohac",), run)

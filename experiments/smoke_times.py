@@ -82,12 +82,15 @@ def main() -> None:
     ap.add_argument("--only", default="")
     a = ap.parse_args()
     names = [n for n in a.only.split(",") if n] or smoke_names()
-    rec = {"date": datetime.date.today().isoformat(), "cpu": _cpu(), "command": " ".join(sys.argv), "presets": []}
-    if os.path.exists(a.json):  # runs already timed stay (one preset at a time: resumable)
+    today = datetime.date.today().isoformat()
+    rec = {"date": today, "cpu": _cpu(), "command": " ".join(sys.argv), "presets": []}
+    if os.path.exists(a.json):  # runs already timed stay (one preset at a time: resumable), and so does the header
         old = json.load(open(a.json))
-        rec["presets"] = [r for r in old.get("presets", []) if r["preset"] not in names]
+        rec = {**old, "presets": [r for r in old.get("presets", []) if r["preset"] not in names]}
+        rec["note"] = f"{old['note']} " if old.get("note") else ""
+        rec["note"] += f"{', '.join(names)} timed {today} on {_cpu()} ({' '.join(sys.argv[1:])})."
     for name in names:
-        r = time_preset(name, a.limit_s)
+        r = {**time_preset(name, a.limit_s), "date": today}
         print(json.dumps(r), flush=True)
         rec["presets"].append(r)
         tmp = a.json + ".tmp"

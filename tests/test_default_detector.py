@@ -32,7 +32,7 @@ def test_the_default_is_the_action_test_on_the_envs_rows():
         "auto",
         "action",
         True,
-        0.75,
+        0.5,
         "env",
     )
     assert _detector("pendulum", d).action_rows == (2,)  # thdot

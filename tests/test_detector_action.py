@@ -77,8 +77,8 @@ def test_action_rows_read_only_the_named_rows():
         p = det.init(jax.random.PRNGKey(0)).params
         params = jax.tree_util.tree_map(lambda x: k if x.ndim == 3 else jnp.zeros_like(x), p)
         rho[read], _ = map(np.asarray, control_mismatch(det, params, o, a, n, rows))
-    assert rho[()][0] > 0.9 and rho[(2,)][0] < 0.02
-    assert rho[()][1] > 0.9 and rho[(2,)][1] > 0.9
+    assert rho[()][0] > 0.8 and rho[(2,)][0] < 0.02  # 0.87 under the default floor (0.05), far above action_rho
+    assert rho[()][1] > 0.85 and rho[(2,)][1] > 0.85  # 0.90 under the default floor: a flipped sign, far above 0.5
 
 
 def test_the_gain_floor_keeps_a_barely_responding_mode_explained_by_its_own_module():

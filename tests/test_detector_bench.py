@@ -1,5 +1,6 @@
 """The detector benchmark: its spawn bookkeeping on hand-made traces, and one tiny end-to-end run."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -86,14 +87,14 @@ def test_tiny_benchmark_end_to_end(tmp_path):
         "defaults",
         [0, 1],
     )
-    # relative to the thesis's detector: the default test's fields, then the tiny sizes
+    # relative to the thesis's detector: the default test's fields (action_rho 0.5 is the thesis's too), then the
+    # tiny sizes
     default_test = {
         "spawn_test": "auto",
         "close_at_episode_end": True,
-        "action_rho": 0.75,
         "action_rows": "env",
         "action_min_rows": 30,
-        "action_gain_floor": 0.015,
+        "action_gain_floor": 0.05,
     }
     assert r["setting"] == {"window": 50, "batch_size": 10, "warmup_windows": 2, **default_test}
     assert 0.5 <= r["matched_accuracy"] <= 1.0  # Hungarian matching never scores below the majority mode share
@@ -168,3 +169,42 @@ def test_streams_that_switch_inside_episodes(tmp_path):
     )
     assert r["switch_steps"] == 40 and "median_delay_steps" in r and "median_delay_steps" in r["per_seed"][0]
     assert "steps)" in B.table([r]).splitlines()[-1]
+
+
+def test_streams_whose_physics_drift(tmp_path):
+    """`drift`: the position moves at every valid step across episode ends, the parameters follow it, and the
+    records carry the modules' ranges of the drifting parameter and the active module's error, also for one module."""
+    for kw in ({"drift": "linear"}, {"drift_steps": 100}, {"drift": "sine", "drift_steps": 100}):
+        with pytest.raises(ConfigError, match="drift"):
+            streams.StreamSpec(policy="scripted", mode_table=(("mass", (1.0, 3.0)),), **kw)
+    with pytest.raises(ConfigError, match="sign cannot drift"):
+        streams.StreamSpec(policy="scripted", drift="linear", drift_steps=100)  # the torque sign
+    table = (("mass", (1.0, 2.0, 3.0)),)
+    spec = streams.StreamSpec(
+        policy="scripted", mode_table=table, switch_every=4, blocks=2, max_actions=100, drift="linear", drift_steps=150
+    )
+    assert spec.key() != dataclasses.replace(spec, drift_steps=151).key() and "linear drift" in spec.name
+    st = streams.make_stream(spec, (0,), str(tmp_path))
+    v = st.valid[0]
+    pos = st.position[0][v]
+    t = np.arange(v.sum())  # a triangle wave of the valid steps, 150 a leg, over episode ends
+    np.testing.assert_allclose(pos, 2.0 * np.where(t % 300 <= 150, t % 300, 300 - t % 300) / 150, atol=1e-4)
+    np.testing.assert_array_equal(st.mode[0][v], np.round(pos).astype(int))
+    assert np.isnan(st.position[0][~v]).all()
+    again = streams.make_stream(spec, (0,), str(tmp_path))  # from the cache, position and all
+    np.testing.assert_array_equal(again.position, st.position)
+    (r,) = B.run(
+        [spec],
+        {"defaults": DetectorConfig(window=50, batch_size=10, warmup_windows=1)},
+        (0,),
+        ("known", "one"),
+        str(tmp_path),
+        log=lambda s: None,
+    )
+    assert r["drift"] == "linear" and r["drift_parameter"] == "mass"
+    assert r["one_modules"] == 1.0 and np.isfinite(r["one_active_loss"]) and np.isfinite(r["active_loss"])
+    lo, hi = r["per_seed"][0]["value_range"]
+    assert 1.0 <= lo < 1.2 and 2.8 < hi <= 3.0
+    for a, b in r["per_seed"][0]["module_ranges"].values():
+        assert 1.0 <= a <= b <= 3.0
+    assert "mass each" in B.table([r]).splitlines()[-1]

@@ -48,6 +48,8 @@ def _unpack(restored: PyTree, like: PyTree) -> PyTree:
 NEUTRAL_FIELDS: dict[tuple[str, str], Any] = {
     ("env", "mode_table"): None,  # a named mode set: as before mode tables existed
     ("env", "switch_steps"): 0,  # modes switch between episodes only
+    ("env", "drift"): "off",  # no drift
+    ("env", "drift_steps"): 0,
     ("env", "physics"): "thesis",  # the ant's thesis model (envs/ant_reacher.py PHYSICS), the only one before
     ("detector", "spawn_test"): "thesis",  # the thesis's window test (detector.action: the other)
     ("detector", "action_rho"): 0.5,

@@ -69,6 +69,13 @@ class EnvConfig(_Base):
     # episode starts in the mode the run's last one ended in, and `switch_every` is then unused. Test episodes keep
     # one mode each. 0: switches between episodes only (`switch_every`).
     switch_steps: int = 0
+    # "linear" | "random_walk": the physics drift through the table's modes instead of switching: a position p in
+    # [0, n_modes - 1] moves at every primitive training step and the parameters are interpolated between modes
+    # floor(p) and ceil(p). linear: back and forth, `drift_steps` steps from the first mode to the last; random_walk:
+    # a walk reflected at the ends whose spread after `drift_steps` steps is the whole range. The modes are the test
+    # points and the reported "true mode" is the nearest one. "off": no drift (`drift_steps` then 0).
+    drift: str = "off"
+    drift_steps: int = 0
     mode_table: dict[str, tuple] | None = None  # e.g. {"length": (0.5, 1.0)}; None: the named set `modes`
     # how the ant is simulated (`envs/ant_reacher.py`): "thesis" (HAC's model: RK4, MuJoCo's default solver, every
     # geom colliding) or "fast" (the same task, cheaper simulation settings; docs/results/ant_fidelity.md)
@@ -111,6 +118,32 @@ class EnvConfig(_Base):
             _int(self, "switch_steps", 2, 100_000_000)  # 1 would switch at every step
             if table.n_modes < 2:
                 _fail("EnvConfig", "switch_steps", self.switch_steps, f"0 with one mode (modes = '{self.modes}')")
+        self._check_drift(table)
+
+    def _check_drift(self, table) -> None:
+        from cohac_jax.envs.mode_table import PARAMS
+        from cohac_jax.envs.modes import DRIFTS
+
+        _choice(self, "drift", ("off", *DRIFTS))
+        if self.drift == "off":
+            if type(self.drift_steps) is not int or self.drift_steps != 0:
+                _fail("EnvConfig", "drift_steps", self.drift_steps, "0 without a drift (drift = 'off')")
+            return
+        _int(self, "drift_steps", 2, 100_000_000)
+        if self.name != "pendulum":  # the ant's parameters are MJX model fields, not interpolated here
+            _fail("EnvConfig", "drift", self.drift, f"'off' for env '{self.name}' (drift is the pendulum's)")
+        if table.n_modes < 2:
+            _fail("EnvConfig", "drift", self.drift, "'off' with one mode: drift moves between the table's modes")
+        if self.switch_steps:
+            _fail("EnvConfig", "switch_steps", self.switch_steps, "0 with a drift (one in-episode process at a time)")
+        for k, vals in table.columns:
+            if PARAMS[self.name][k].sign and len(set(vals)) > 1:  # halfway between -1 and 1 is no torque at all
+                _fail("EnvConfig", "drift", self.drift, f"'off' with '{k}' varying across modes (a sign cannot drift)")
+
+    @property
+    def in_episode(self) -> bool:
+        """Whether the mode changes at primitive steps (`switch_steps` or `drift`), not between episodes."""
+        return bool(self.switch_steps) or self.drift != "off"
 
     @property
     def table(self):

@@ -96,6 +96,8 @@ def train_rows(m: dict, seeds: tuple[int, ...], start: int, chunk: int) -> pd.Da
         for k in range(um.shape[-2]):
             for j in range(um.shape[-1]):
                 cols[f"steps_module_{k}_mode_{j}"] = um[..., k, j].reshape(-1)
+    if "drift_position" in m:  # a drift: where it stood at the episode's start (true_mode is the nearest mode)
+        cols["drift_position"] = m["drift_position"].reshape(-1)
     for key, v in m.items():
         if key.startswith(("critic_loss_", "actor_loss_", "q_mean_", "reached_", "buffer_")):
             cols[key] = np.asarray(v).reshape(-1)

@@ -9,12 +9,17 @@ exactly as `hac.acting.collect` calls them, vmapped over settings x seeds: setti
 hyper-parameters share one program.
 
 Every setting runs in two arms: `known` (max_modules = known_modes = the stream's modes, as fig5_3) and
-`open` (max_modules = 5, known_modes unset, thesis 5.4.1). Metrics per (setting, seed), from the trace of the
+`open` (max_modules = 5, known_modes unset, thesis 5.4.1); `one` (a single module that keeps adapting, on request)
+is the baseline of a drift. Metrics per (setting, seed), from the trace of the
 active module after every valid step:
   matched accuracy (Hungarian), switch delay in windows (median and max over the stream's mode changes;
   inf where the new mode is never shown) and in steps (median; for streams that switch inside episodes),
   premature spawns (a module first used inside a mode block whose mode already has one: the initial module
   belongs to the first block's mode), modules used, false switches per 10^5 steps (`metrics.false_switches`).
+On a drifting stream (`StreamSpec.drift`; its modes the nearest table entries) also: the drifting parameter's
+range each module covers (10th to 90th percentile of the values where it is active) and the range over the
+modules used, and the active module's prediction error (the detector's loss of its last closed window, averaged
+over the steps).
 """
 
 from __future__ import annotations
@@ -43,6 +48,7 @@ from cohac_jax.envs import make_env
 
 PyTree = Any
 ARMS = ("known", "open")
+ALL_ARMS = (*ARMS, "one")  # `one`: asked for by name (`--arms known,open,one`)
 OPEN_MAX_MODULES = 5
 DEFAULT_STREAMS = ("pendulum/torque_sign:random", "pendulum/torque_sign:scripted", "pendulum/mass:scripted")
 
@@ -87,12 +93,13 @@ def _trace(tracker, end_update: bool, states, run_seed: jax.Array, keys: jax.Arr
         states = close(states, jax.vmap(tracker.window_full)(states), k)
         if end_update:
             states = close(states, g(valid) & g(end), jax.vmap(lambda k: jax.random.fold_in(k, 1))(k))
-        return states, jax.vmap(tracker.active)(states).astype(jnp.int8)
+        loss = jax.vmap(tracker.window_record)(states)["loss"].astype(jnp.float32)  # the last closed window's
+        return states, (jax.vmap(tracker.active)(states).astype(jnp.int8), loss)
 
     L = xs[0].shape[1]
     sw = lambda v: jnp.swapaxes(v, 0, 1)
-    _, act = jax.lax.scan(body, states, (*(sw(v) for v in xs), jnp.arange(L)))
-    return act.T
+    _, (act, loss) = jax.lax.scan(body, states, (*(sw(v) for v in xs), jnp.arange(L)))
+    return act.T, loss.T
 
 
 def arm_config(cfg: DetectorConfig, arm: str, n_modes: int) -> DetectorConfig:
@@ -100,7 +107,27 @@ def arm_config(cfg: DetectorConfig, arm: str, n_modes: int) -> DetectorConfig:
         return cfg.replace(max_modules=n_modes, known_modes=n_modes)
     if arm == "open":
         return cfg.replace(max_modules=max(OPEN_MAX_MODULES, n_modes), known_modes=None)
-    raise ConfigError(f"arm '{arm}' is invalid: allowed one of {list(ARMS)}")
+    if arm == "one":
+        return cfg.replace(max_modules=1, known_modes=1)
+    raise ConfigError(f"arm '{arm}' is invalid: allowed one of {list(ALL_ARMS)}")
+
+
+def drift_metrics(active: np.ndarray, value: np.ndarray, loss: np.ndarray) -> dict[str, Any]:
+    """One run's drift metrics (valid steps): the parameter `value` at each step and the active module's last
+    window loss (NaN before the first window, and ignored)."""
+    ranges = {}
+    for k in np.unique(active):
+        v = value[active == k]
+        if v.size >= 0.01 * value.size:  # a module active on fewer than 1% of the steps spans nothing
+            lo, hi = np.percentile(v, [10, 90])
+            ranges[int(k)] = [float(lo), float(hi)]
+    finite = loss[np.isfinite(loss)]
+    return dict(
+        module_ranges=ranges,
+        value_range=[float(value.min()), float(value.max())],
+        range_per_module=float(value.max() - value.min()) / max(len(np.unique(active)), 1),
+        active_loss=float(finite.mean()) if finite.size else float("nan"),
+    )
 
 
 def seed_metrics(active: np.ndarray, mode: np.ndarray, window: int, n_modes: int) -> dict[str, Any]:
@@ -135,33 +162,44 @@ def evaluate(
     out: dict[str, dict[str, list[dict]]] = {lbl: {} for lbl in settings}
     xs = tuple(jnp.asarray(v) for v in (stream.obs, stream.action, stream.next_obs, stream.valid, stream.end))
     S = len(stream.seeds)
+    value = None if stream.position is None else drift_value(spec, stream.position)
     for arm in arms:
         cfgs = {lbl: arm_config(c, arm, spec.n_modes) for lbl, c in settings.items()}
         groups: dict[Any, list[str]] = {}
         for lbl, c in cfgs.items():
             groups.setdefault(_static(c), []).append(lbl)
         for static, labels in groups.items():
-            tracker = make_tracker(spec.env, static, spec.n_modes)
+            n = 1 if arm == "one" else spec.n_modes  # a single module stands in for every mode
+            tracker = make_tracker(spec.env, static, n)
             states = []
             for lbl in labels:
-                tk = make_tracker(spec.env, cfgs[lbl], spec.n_modes)
+                tk = make_tracker(spec.env, cfgs[lbl], n)
                 keys = jnp.stack([jax.random.PRNGKey(10_007 + s) for s in stream.seeds])
                 states.append(jax.vmap(tk.init)(keys))
             states = jax.tree_util.tree_map(lambda *x: jnp.concatenate(x), *states)
             run_seed = jnp.tile(jnp.arange(S), len(labels))
             keys = jnp.stack([jax.random.PRNGKey(20_011 + s) for s in stream.seeds] * len(labels))
             end_update = bool(getattr(tracker, "closes_at_episode_end", False))  # as hac.collect's hook
-            act = np.asarray(_trace(tracker, end_update, states, run_seed, keys, xs))
+            act, loss = (np.asarray(x) for x in _trace(tracker, end_update, states, run_seed, keys, xs))
             for i, lbl in enumerate(labels):
                 rows = []
                 for j in range(S):
                     v = stream.valid[j]
                     r = act[i * S + j][v].astype(np.int64)
-                    rows.append(
-                        dict(seed=stream.seeds[j], **seed_metrics(r, stream.mode[j][v], static.window, spec.n_modes))
-                    )
+                    row = dict(seed=stream.seeds[j], **seed_metrics(r, stream.mode[j][v], static.window, spec.n_modes))
+                    if value is not None:
+                        row.update(drift_metrics(r, value[j][v], loss[i * S + j][v]))
+                    rows.append(row)
                 out[lbl][arm] = rows
     return out
+
+
+def drift_value(spec: StreamSpec, position: np.ndarray) -> np.ndarray:
+    """The drifting parameter's value at each drift position (the first table column that varies)."""
+    column = next((v for _, v in spec.mode_set.columns if len(set(v)) > 1), None)
+    if column is None:  # a table whose modes are all alike: the position itself
+        return np.asarray(position, np.float64)
+    return np.interp(position, np.arange(len(column)), np.asarray(column, np.float64))
 
 
 def record(spec: StreamSpec, label: str, cfg: DetectorConfig, per_arm: dict[str, list[dict]]) -> dict[str, Any]:
@@ -188,8 +226,15 @@ def record(spec: StreamSpec, label: str, cfg: DetectorConfig, per_arm: dict[str,
         rec["physics"] = spec.physics
     if spec.switch_steps is not None:
         rec["switch_steps"] = spec.switch_steps  # switches inside episodes (then switch_every counts episodes only)
+    if spec.drift is not None:
+        rec["drift"], rec["drift_steps"] = spec.drift, spec.drift_steps
+        rec["drift_parameter"] = next((k for k, v in spec.mode_set.columns if len(set(v)) > 1), "position")
     for arm, rows in per_arm.items():
-        pre = "" if arm == "known" else "open_"
+        pre = {"known": "", "open": "open_", "one": "one_"}[arm]
+        if spec.drift is not None:
+            rec[pre + "modules"] = float(np.mean([r["modules"] for r in rows]))
+            rec[pre + "range_per_module"] = float(np.mean([r["range_per_module"] for r in rows]))
+            rec[pre + "active_loss"] = float(np.nanmean([r["active_loss"] for r in rows]))
         rec[pre + "seeds"] = [r["seed"] for r in rows]
         rec[pre + "matched_accuracy"] = float(np.mean([r["matched_accuracy"] for r in rows]))
         rec[pre + "min_matched_accuracy"] = float(np.min([r["matched_accuracy"] for r in rows]))
@@ -220,8 +265,8 @@ def run(
     if settings is None:
         settings = {"defaults": DetectorConfig(), "thesis": THESIS}
     for a in arms:
-        if a not in ARMS:
-            raise ConfigError(f"arm '{a}' is invalid: allowed one of {list(ARMS)}")
+        if a not in ALL_ARMS:
+            raise ConfigError(f"arm '{a}' is invalid: allowed one of {list(ALL_ARMS)}")
     out = []
     for spec in streams:
         t = time.time()
@@ -243,6 +288,7 @@ def run(
 
 def _stream_label(r: dict[str, Any]) -> str:
     steps = f"~{r['switch_steps']}st" if "switch_steps" in r else ""
+    steps += f"~{r['drift']}/{r['drift_steps']}" if "drift" in r else ""
     return f"{r['mode_set']}:{r['policy']}" + (f"@{r['physics']}" if "physics" in r else "") + steps
 
 
@@ -273,6 +319,12 @@ def table(records: list[dict[str, Any]]) -> str:
             opened = ""
         show_steps = "switch_steps" in r and "median_delay_steps" in r
         steps = f"  (median delay {r['median_delay_steps']:.0f} steps)" if show_steps else ""
+        for pre, arm in (("", "known"), ("open_", "open"), ("one_", "one")):
+            if "drift" in r and pre + "active_loss" in r:
+                steps += (
+                    f"  [{arm}: {r[pre + 'modules']:.1f} modules, {r[pre + 'range_per_module']:.2f} "
+                    f"{r['drift_parameter']} each, loss {r[pre + 'active_loss']:.4f}]"
+                )
         lines.append(f"{_stream_label(r):<34} {r['label']:<16} {known} | {opened}{steps}")
     return "\n".join(lines)
 

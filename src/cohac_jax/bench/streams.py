@@ -34,8 +34,8 @@ import numpy as np
 from cohac_jax.config import ConfigError, HacConfig, _fail, _int
 from cohac_jax.detector.config import DetectorConfig
 from cohac_jax.envs import make_env
-from cohac_jax.envs.base import mode_params, within
-from cohac_jax.envs.modes import mode_schedule
+from cohac_jax.envs.base import drift_params, mode_params, within
+from cohac_jax.envs.modes import drift_step, mode_schedule, nearest_mode
 
 POLICIES = ("random", "scripted", "trained")
 PAD = 10_000  # stream lengths are padded to a multiple of this
@@ -80,6 +80,11 @@ class StreamSpec:
     # steps with this mean (the order cyclic or random as `order`); None: between episodes, every
     # `episodes_per_block()` episodes. The pendulum's random and scripted streams only.
     switch_steps: int | None = None
+    # beyond the thesis: the physics drift through the table's modes at every valid step (`EnvConfig.drift`,
+    # "linear" or "random_walk", with `drift_steps`); the stream's mode is then the nearest one and `position`
+    # records where the drift stood. The pendulum's random and scripted streams only.
+    drift: str | None = None
+    drift_steps: int | None = None
 
     def __post_init__(self) -> None:
         from cohac_jax.config import EnvConfig
@@ -87,6 +92,20 @@ class StreamSpec:
 
         if self.mode_table is not None:
             object.__setattr__(self, "modes", CUSTOM)
+        if (self.drift is None) != (self.drift_steps is None):
+            _fail(
+                "StreamSpec",
+                "drift_steps",
+                self.drift_steps,
+                f"given with drift and only then (drift = {self.drift!r})",
+            )
+        if self.drift is not None:
+            if self.switch_steps is not None:
+                _fail("StreamSpec", "switch_steps", self.switch_steps, "None with a drift")
+            if self.policy not in ("random", "scripted"):
+                _fail("StreamSpec", "drift", self.drift, "None for a trained stream (the pendulum's random / scripted)")
+            # the drift's own checks (a known kind, two or more modes, no sign varying, the pendulum)
+            EnvConfig(**self._env_fields(), drift=self.drift, drift_steps=self.drift_steps)
         EnvConfig(**self._env_fields())  # validates env and mode set / table (errors name the field)
         if self.policy not in POLICIES:
             _fail("StreamSpec", "policy", self.policy, f"one of {list(POLICIES)}")
@@ -149,7 +168,8 @@ class StreamSpec:
     def name(self) -> str:
         physics = "" if self.physics == "thesis" else f" ({self.physics} physics)"
         steps = "" if self.switch_steps is None else f" (switch every ~{self.switch_steps} steps)"
-        return f"{self.env}/{self.modes_label}:{self.policy}{physics}{steps}"
+        drift = "" if self.drift is None else f" ({self.drift} drift, {self.drift_steps} steps)"
+        return f"{self.env}/{self.modes_label}:{self.policy}{physics}{steps}{drift}"
 
     @property
     def n_modes(self) -> int:
@@ -175,6 +195,8 @@ class StreamSpec:
             d.pop("physics")  # so are the thesis model's
         if self.switch_steps is None:
             d.pop("switch_steps")  # and those of switches between episodes
+        if self.drift is None:
+            d.pop("drift"), d.pop("drift_steps")  # and those without a drift
         d.update(version=STREAM_VERSION, switch_every=self.episodes_per_block(), schedule=self.order)
         if self.env == "ant_reacher" and self.policy == "random":
             d["engine"] = "mujoco-c"  # `bench.ant_streams` (the pendulum's keys are unchanged)
@@ -198,6 +220,7 @@ class Stream:
     end: np.ndarray  # bool: the last step of an episode
     mode: np.ndarray  # int32: the true mode (-1 on padding)
     seeds: tuple[int, ...]
+    position: np.ndarray | None = None  # float32: a drift's position (NaN on padding); None without a drift
 
 
 def _scripted_action(params, obs, key, noise: float = 0.1, random_prob: float = 0.2):
@@ -290,6 +313,36 @@ def _rollouts_step_switch(env, policy: str, table, n_modes: int, order: str, n_e
     k0, keys = jax.random.split(key)
     carry = (jnp.zeros((), jnp.int32), draw(k0))
     return jax.lax.scan(episode, carry, jax.random.split(keys, n_episodes))[1]
+
+
+@partial(jax.jit, static_argnums=(0, 1, 3, 4, 5, 6))
+def _rollouts_drift(env, policy: str, table, n_modes: int, drift: str, drift_steps: int, n_episodes: int, key):
+    """`_rollouts` with the physics drifting at every valid step (`StreamSpec.drift`): one seed's episodes in
+    order, the position and the step count carried across episode ends (`envs.modes.drift_step`, as training
+    moves them). Leaves (episodes, max_actions, ...), plus each step's position."""
+    T = env.max_actions
+
+    def episode(carry, k):
+        pos, t = carry
+        kg, kr, ks = jax.random.split(k, 3)
+        goal = env.sample_end_goal(kg)
+        state = env.reset(drift_params(table, pos), kr, goal)
+
+        def step(c, kt):
+            state, done, pos, t = c
+            k_drift, k_act = jax.random.split(kt)
+            obs, a, nxt, o2, hit = _act_and_step(env, policy, drift_params(table, pos), state, goal, k_act)
+            moved = drift_step(k_drift, pos, t, n_modes, drift, drift_steps)
+            live = ~done
+            out = (obs, a, o2, live, pos)
+            return (nxt, done | hit, jnp.where(live, moved, pos), t + live.astype(jnp.int32)), out
+
+        init = (state, jnp.zeros((), bool), pos, t)
+        (_, _, pos, t), out = jax.lax.scan(step, init, jax.random.split(ks, T))
+        return (pos, t), out
+
+    carry = (jnp.zeros((), jnp.float32), jnp.zeros((), jnp.int32))
+    return jax.lax.scan(episode, carry, jax.random.split(key, n_episodes))[1]
 
 
 def _policy_id(policy_dir: str) -> str:
@@ -427,6 +480,18 @@ def _generate(spec: StreamSpec, seeds: list[int]) -> list[dict[str, np.ndarray]]
             d.pop("goal")  # not a stream field (the cache files keep their keys)
             out.append(d)
         return out
+    if spec.drift is not None:  # the physics drift (the pendulum's random / scripted streams)
+        env = make_env(spec.env, spec.max_actions, spec.physics)
+        table = env.mode_table(spec.mode_set)
+        for s in seeds:
+            args = (env, spec.policy, table, spec.n_modes, spec.drift, spec.drift_steps, E, jax.random.PRNGKey(s))
+            obs, a, o2, valid, pos = jax.device_get(_rollouts_drift(*args))
+            end = np.arange(valid.shape[1])[None, :] == valid.sum(1)[:, None] - 1
+            flat = lambda x: x.reshape(-1, x.shape[-1])
+            keep = valid.reshape(-1)
+            d = _flat(flat(obs), flat(a), flat(o2), keep, end.reshape(-1), np.asarray(nearest_mode(pos)).reshape(-1))
+            out.append({**d, "position": pos.reshape(-1)[keep].astype(np.float32)})
+        return out
     if spec.switch_steps is not None:  # switches inside episodes (the pendulum's random / scripted streams)
         env = make_env(spec.env, spec.max_actions, spec.physics)
         table = env.mode_table(spec.mode_set)
@@ -518,6 +583,14 @@ def make_stream(
     pad = lambda x, fill: np.concatenate([x, np.full((L - len(x), *x.shape[1:]), fill, x.dtype)])
     get = lambda k, fill: np.stack([pad(have[s][k], fill) for s in seeds])
     valid = np.stack([np.arange(L) < len(have[s]["mode"]) for s in seeds])
+    position = get("position", np.nan) if spec.drift is not None else None
     return Stream(
-        get("obs", 0), get("action", 0), get("next_obs", 0), valid, get("end", False), get("mode", -1), tuple(seeds)
+        get("obs", 0),
+        get("action", 0),
+        get("next_obs", 0),
+        valid,
+        get("end", False),
+        get("mode", -1),
+        tuple(seeds),
+        position,
     )

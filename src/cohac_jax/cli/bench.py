@@ -134,10 +134,22 @@ def detector_bench(
             "random and scripted streams; delays then also in steps)"
         ),
     ] = None,
+    drift: Annotated[
+        str | None,
+        typer.Option(
+            help="drift the physics through the table's modes instead: linear or random_walk (the pendulum's "
+            "random and scripted streams; with --drift-steps)"
+        ),
+    ] = None,
+    drift_steps: Annotated[
+        int | None, typer.Option(help="a drift's steps from the first mode to the last (linear), or its spread")
+    ] = None,
     physics: Annotated[
         str, typer.Option(help="how the streams' env is simulated: thesis, or fast (the ant's fast model)")
     ] = "thesis",
-    arms: Annotated[str, typer.Option(help="known (modes known) and/or open (max 5 modules, unknown)")] = "known,open",
+    arms: Annotated[
+        str, typer.Option(help="known (modes known), open (max 5 modules, unknown), one (a single module)")
+    ] = "known,open",
     cache: Annotated[str, typer.Option(help="stream cache directory")] = "runs/detector_bench",
     json_out: Annotated[str | None, typer.Option("--json", help="write the records (a JSON list) here")] = None,
 ) -> None:
@@ -150,7 +162,14 @@ def detector_bench(
     try:
         specs = [
             bench_streams.StreamSpec.parse(
-                s, policy, switch_every=switch_every, blocks=blocks, physics=physics, switch_steps=switch_steps
+                s,
+                policy,
+                switch_every=switch_every,
+                blocks=blocks,
+                physics=physics,
+                switch_steps=switch_steps,
+                drift=drift,
+                drift_steps=drift_steps,
             )
             for s in (streams or list(B.DEFAULT_STREAMS))
         ]

@@ -17,13 +17,13 @@ relative difference
 
 (f = `action_gain_floor`, j over the live modules; Frobenius norms, over the obs rows `Detector.action_rows`:
 `action_rows` if given, else the env's `action_response_rows`; all if empty): 0 when the module's action response
-matches, 1 for a flipped torque sign (B = -2G), about 0.96 between the pendulum's masses 1 and 50 (0.84 with the
-default floor while a 0.1 kg module is live). The floor: a 50 kg pendulum's gain is 1/50 of the 1 kg one's and
-smaller than Adam's step on the module's action weights, so its module's own G is noise-sized, and without the floor
-its rho on its own windows swings between 0 and 1. The pendulum's masses need its thdot row only (its
-`action_response_rows`, with the default `action_rho = 0.75`): a linear module's action coefficients in the cos /
-sin rows are artifacts of the state nonlinearity under a state-dependent policy and swamp a 50 kg pendulum's
-response (docs/design.md).
+matches, 1 for a flipped torque sign (B = -2G), about 0.96 between the pendulum's masses 1 and 50 (0.66 with the
+default floor while a 0.1 kg module is live), 0.6 between pole lengths 0.5 and 1.0. The floor: a 50 kg pendulum's
+gain is 1/50 of the 1 kg one's and smaller than Adam's step on the module's action weights, so its module's own G is
+noise-sized, and without the floor its rho on its own windows swings between 0 and 1. The pendulum's masses need its
+thdot row only (its `action_response_rows`, with the defaults `action_rho = 0.5`, `action_gain_floor = 0.05`): a
+linear module's action coefficients in the cos / sin rows are artifacts of the state nonlinearity under a
+state-dependent policy and swamp a 50 kg pendulum's response (docs/design.md).
 Module i "explains" the window when rho_i < `action_rho`. Steps with
 little action variation give no evidence: the ridge shrinks B to 0 (rho to 0), so such windows never spawn; nor
 does a window of fewer than `action_min_rows` rows (an episode's short tail), whose regression is noise.

@@ -102,11 +102,16 @@ class DetectorConfig(_Base):
     # 0.037 with "action". Fields added after runs existed: checkpoint.NEUTRAL_FIELDS keeps old fingerprints, and
     # every thesis preset pins the thesis's values in its [detector] table.
     spawn_test: str = "auto"
-    # "action": a module explains a window while its control-Jacobian mismatch rho (in [0, 1]) is below this. 0.75:
-    # the pendulum's masses 1 / 0.1 / 50 on the thdot row need it (0.967 matched accuracy on `cohac detector-bench`
-    # seeds 100-119, 0.676 at 0.5 on all rows); the torque sign (rho ~ 1) is as good at 0.75 as at 0.5 (0.986 on
-    # the scripted stream, 0.990-0.996 on the trained ones), and the ant's qvel rows give 0.988-0.996 at 0.75.
-    action_rho: float = 0.75
+    # "action": a module explains a window while its control-Jacobian mismatch rho (in [0, 1]) is below this. For two
+    # modes whose action responses are k apart, rho = (k - 1) / (k + 1): the torque sign ~1, the masses 1 / 0.1 / 50
+    # 0.82 and above, a user's pole lengths 0.5 / 1.0 (k = 4) 0.6. 0.5, with the gain floor 0.05 (below): 0.75
+    # passed every pair less than 7x apart, so the pole lengths scored 0.594 on `cohac detector-bench` (seeds
+    # 100-119, scripted; one module followed both lengths, retrained on every switch window), 0.960 at 0.5. Under
+    # the old floor 0.015, 0.5 cost the masses (0.919, premature spawns in 5 of 20): a 50 kg module's noise-sized
+    # gain (4x off, but 0.005 absolute against the 1 kg mode's 0.08) read rho 0.52 on its own windows; the floor
+    # 0.05 takes such a mismatch below 0.5 (scripted masses 0.985, as at 0.75). The torque sign (rho ~ 1) and the
+    # ant's qvel rows are not near either threshold.
+    action_rho: float = 0.5
     # "action": the obs rows rho reads. "env" (default; a string so that TOML and JSON can write it): the env's
     # `action_response_rows` (the pendulum's (2,) = thdot, the ant's 14 qvel rows); () = every row. Why not every
     # row: a linear module's action coefficients in the pendulum's cos/sin rows are artifacts of the state
@@ -129,9 +134,12 @@ class DetectorConfig(_Base):
     # within Adam's step, which is larger than that gain, so its module's rho on its own windows swings between 0
     # and 1; the window then goes to another module, which learns the wrong gain. On the fig5_9-cpu policy's mass
     # stream (`cohac detector-bench`, seeds 100-119) 0.015 lifts the matched accuracy from 0.692 to 0.983 (exactly 3
-    # modules in 19 of 20 open-arm seeds, from 1); 0.03 merges the 1 kg and 50 kg modes (0.802). docs/design.md,
-    # "The default detector". 0 is the neutral value.
-    action_gain_floor: float = 0.015
+    # modules in 19 of 20 open-arm seeds, from 1); 0.03 merges the 1 kg and 50 kg modes (0.802) under action_rho
+    # 0.75, whose rho (0.84) it takes below 0.75. Under action_rho 0.5 the floor must be larger, 0.05 (0.04 and
+    # 0.07 score alike on the scripted masses): the 1 kg / 50 kg pair keeps rho 0.66, and the noise-sized 50 kg gain
+    # needs about 0.02 x the 1 kg gain to read below 0.5. docs/design.md, "The default detector". 0 is the neutral
+    # value.
+    action_gain_floor: float = 0.05
 
     def __post_init__(self) -> None:
         if isinstance(self.hidden, list):

@@ -192,3 +192,15 @@ class Env(abc.ABC):
 def mode_params(table: PyTree, mode: Array) -> PyTree:
     """The batched parameter swap: one mode's parameters from a stacked table (traced `mode`)."""
     return jax.tree_util.tree_map(lambda x: x[mode], table)
+
+
+def drift_params(table: PyTree, position: Array) -> PyTree:
+    """The parameters at a drift position (traced float in [0, n_modes - 1]): interpolated between modes
+    floor(position) and the next, exactly a mode's at an integer position (`EnvConfig.drift`)."""
+
+    def one(x):
+        i = jnp.clip(jnp.floor(position).astype(jnp.int32), 0, x.shape[0] - 2)
+        f = (position - i).astype(x.dtype)
+        return x[i] * (1 - f) + x[i + 1] * f
+
+    return jax.tree_util.tree_map(one, table)

@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import math
+
 import jax
 import jax.numpy as jnp
 
 SCHEDULES = ("cyclic", "random")
+DRIFTS = ("linear", "random_walk")
 
 
 def check_schedule(order: str, switch_every: int, n_modes: int) -> None:
@@ -47,3 +50,22 @@ def switch_step(key: jax.Array, mode: jax.Array, n_modes: int, switch_steps: int
     flip = jax.random.uniform(k_flip) < 1.0 / switch_steps
     step = 1 if order == "cyclic" else jax.random.randint(k_to, (), 1, n_modes)
     return jnp.where(flip, (mode + step) % n_modes, mode).astype(jnp.int32)
+
+
+def drift_step(key: jax.Array, position: jax.Array, t: jax.Array, n_modes: int, drift: str, drift_steps: int):
+    """The drift position after primitive step `t` (the run's steps before it) of `EnvConfig.drift`: a float in
+    [0, n_modes - 1]. linear: a triangle wave, `drift_steps` steps from 0 to n_modes - 1 and as many back (a
+    function of the step count alone); random_walk: a Gaussian step of std (n_modes - 1) / sqrt(drift_steps),
+    reflected at both ends. Pure; traced scalars."""
+    top = float(n_modes - 1)
+    if drift == "linear":
+        phase = jnp.mod(t + 1, 2 * drift_steps).astype(jnp.float32) / drift_steps  # [0, 2)
+        return top * jnp.where(phase <= 1.0, phase, 2.0 - phase)
+    p = position + top / math.sqrt(drift_steps) * jax.random.normal(key, (), jnp.float32)
+    p = top - jnp.abs(top - jnp.abs(p))  # reflected at 0, then at the top (a step is far shorter than the range)
+    return jnp.clip(p, 0.0, top)
+
+
+def nearest_mode(position: jax.Array) -> jax.Array:
+    """The table mode nearest a drift position: what the tables report as the true mode."""
+    return jnp.round(position).astype(jnp.int32)

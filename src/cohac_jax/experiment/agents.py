@@ -88,8 +88,10 @@ def make_agent(
     detector_cfg: DetectorConfig,
     n_modes: int,
     moduled_level: int = 0,
+    value_input: bool = False,
 ) -> Agent:
-    """The agent `name` on `env` with `n_modes` hidden modes (the oracle and onehot agents see them)."""
+    """The agent `name` on `env` with `n_modes` hidden modes (the oracle and onehot agents see them). With
+    `value_input` (a drift) the oracle is one module fed the true drift position as an input instead."""
     check_agent(name, hac_cfg.levels, moduled_level, n_modes, detector_cfg)
     if name in ("ddpg", "flat_cohac"):
         # a flat agent's single level gets the whole action budget as its horizon (one call = the episode)
@@ -101,6 +103,12 @@ def make_agent(
         return Agent(name, build(env, hac_cfg), Wiring())
     if name == "ddpg":
         return Agent(name, build(env, hac_cfg, dense_flat=True), Wiring())
+    if name == "oracle" and value_input:
+        return Agent(
+            name,
+            build(env, hac_cfg, context_dims=tuple(1 if i == moduled_level else 0 for i in range(L))),
+            Wiring(onehot_levels=(moduled_level,), value_input=True, moduled_level=moduled_level, n_modes=n_modes),
+        )
     if name == "oracle":
         return Agent(
             name,

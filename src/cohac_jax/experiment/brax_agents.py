@@ -142,6 +142,8 @@ class BraxExperimentConfig(_Base):
             _fail("EnvConfig", "switch_every", self.env.switch_every, f"a multiple of brax.num_envs = {n}")
         if self.env.switch_steps:  # `envs.brax_env` switches between an env's episodes only
             _fail("EnvConfig", "switch_steps", self.env.switch_steps, f"0 for the Brax agent '{self.agent}'")
+        if self.env.drift != "off":
+            _fail("EnvConfig", "drift", self.env.drift, f"'off' for the Brax agent '{self.agent}'")
         per_test = self.steps_per_test
         if per_test % n:
             _fail("BraxConfig", "num_envs", n, f"a divisor of test_every * max_actions = {per_test}")

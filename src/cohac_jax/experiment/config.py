@@ -102,8 +102,9 @@ class ExperimentConfig(_Base):
             _fail("ExperimentConfig", "agent", self.agent, f"one of {list(AGENTS)}")
         check_agent(self.agent, self.hac.levels, self.moduled_level, self.env.n_modes, self.detector)
         n, p = self.protocol.envs_per_run, self.protocol
-        if self.env.switch_steps and n != 1:
-            _fail("ProtocolConfig", "envs_per_run", n, "1 with env.switch_steps (a run's mode switches at its steps)")
+        if self.env.in_episode and n != 1:
+            what = "env.switch_steps" if self.env.switch_steps else "env.drift"
+            _fail("ProtocolConfig", "envs_per_run", n, f"1 with {what} (a run's mode changes at its steps)")
         if self.env.n_modes > 1 and self.env.switch_every % n:  # one mode: the schedule never switches
             _fail("EnvConfig", "switch_every", self.env.switch_every, f"a multiple of protocol.envs_per_run = {n}")
         if p.test_advances_schedule and (p.test_episodes_per_mode * self.env.n_modes) % n:

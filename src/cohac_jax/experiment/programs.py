@@ -174,9 +174,12 @@ def build_agent(cfg: ExperimentConfig) -> Agent:
     hyper-parameters never reach it and changing them never recompiles."""
     s = cfg.static_config()
     env = make_env(s.env.name, s.env.max_actions, s.env.physics)
-    agent = make_agent(s.agent, env, s.hac, s.detector, s.env.n_modes, s.moduled_level)
-    if s.env.switch_steps:  # the mode switches at primitive training steps
-        switch = StepSwitch(s.env.table, s.env.n_modes, s.env.switch_steps, s.env.schedule)
+    drifts = s.env.drift != "off"
+    agent = make_agent(s.agent, env, s.hac, s.detector, s.env.n_modes, s.moduled_level, value_input=drifts)
+    if s.env.in_episode:  # the mode switches or drifts at primitive training steps
+        switch = StepSwitch(
+            s.env.table, s.env.n_modes, s.env.switch_steps, s.env.schedule, s.env.drift, s.env.drift_steps
+        )
         agent = dataclasses.replace(agent, wiring=dataclasses.replace(agent.wiring, switch=switch))
     return agent
 
@@ -195,7 +198,13 @@ def init_state(agent: Agent, cfg: ExperimentConfig) -> TrainState:
     """Every run's initial state: networks from its seed, hyper-parameters from its setting."""
     hac_hp, det_hp = run_hypers(cfg)
     state = _init_runs(agent, jnp.asarray(cfg.run_seeds), hac_hp, det_hp)
-    if agent.wiring.switch is not None:  # switches at steps: the first episode's mode, then wherever a run is
+    if agent.wiring.switch is not None and agent.wiring.switch.drifts:  # a drift starts at the first mode
+        runs = len(cfg.run_seeds)
+        state = state.replace(
+            env_mode=jnp.zeros((runs,), jnp.int32),
+            env_drift=(jnp.zeros((runs,), jnp.float32), jnp.zeros((runs,), jnp.int32)),
+        )
+    elif agent.wiring.switch is not None:  # switches at steps: the first episode's mode, then wherever a run is
         state = state.replace(env_mode=jnp.asarray(training_modes(cfg)[:, 0], jnp.int32))
     return state
 

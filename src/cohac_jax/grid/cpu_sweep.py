@@ -83,7 +83,7 @@ def cpu_presets() -> list[str]:
     from cohac_jax.experiment import presets
 
     def on_the_pendulum(name: str) -> bool:
-        return all(cfg.env.name == "pendulum" and not cfg.env.switch_steps for _, cfg in presets.get(name).runs)
+        return all(cfg.env.name == "pendulum" and not cfg.env.in_episode for _, cfg in presets.get(name).runs)
 
     return sorted((n for n in presets.names() if n.endswith(SUFFIX) and on_the_pendulum(n)), key=_figure_order)
 

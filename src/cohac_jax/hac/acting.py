@@ -11,9 +11,9 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from cohac_jax.envs.base import mode_params, within
+from cohac_jax.envs.base import drift_params, mode_params, within
 from cohac_jax.envs.mode_table import ModeTable
-from cohac_jax.envs.modes import switch_step
+from cohac_jax.envs.modes import drift_step, nearest_mode, switch_step
 from cohac_jax.hac.structure import AgentState, Hac, HacHyper
 
 Array = jax.Array
@@ -321,14 +321,22 @@ def _where_runs(mask: Array, new: PyTree, old: PyTree) -> PyTree:
 
 @dataclass(frozen=True)
 class StepSwitch:
-    """The mode switching at primitive steps inside an episode (`EnvConfig.switch_steps`; static): each step of a
-    running episode switches its mode with probability 1 / `switch_steps`, in the order `order`, and the env's
-    parameters follow at the next step (the batched parameter swap, per step)."""
+    """The mode changing at primitive steps inside an episode (static). `switch_steps` (`EnvConfig.switch_steps`):
+    each step of a running episode switches its mode with probability 1 / `switch_steps`, in the order `order`,
+    and the env's parameters follow at the next step (the batched parameter swap, per step). `drift`
+    (`EnvConfig.drift`, then `switch_steps` is 0): a position between the table's modes moves at every step
+    (`envs.modes.drift_step`), the parameters are interpolated there, and the mode is the nearest one."""
 
     mode_set: str | ModeTable
     n_modes: int
     switch_steps: int
     order: str = "cyclic"
+    drift: str = "off"
+    drift_steps: int = 0
+
+    @property
+    def drifts(self) -> bool:
+        return self.drift != "off"
 
 
 @struct.dataclass
@@ -344,6 +352,8 @@ class Episode:
     mode: Array | None = None
     switches: Array | None = None
     usage_modes: Array | None = None
+    # with a drifting `StepSwitch`: each run's (position, steps so far) at the episode's end
+    drift: tuple | None = None
 
 
 def collect(
@@ -361,7 +371,8 @@ def collect(
     n_envs: int = 1,
     switch: StepSwitch | None = None,
     mode: Array | None = None,
-    inputs_of: Callable[[Array], tuple[Array, Array]] | None = None,
+    inputs_of: Callable[..., tuple[Array, Array]] | None = None,
+    drift_state: tuple | None = None,
 ) -> Episode:
     """Run one episode for every run of the batch (leading axis of all inputs).
 
@@ -377,9 +388,10 @@ def collect(
     verdict alone (a switch; nothing learns).
 
     `switch` (one episode per run): the mode changes at primitive steps, starting from `mode` (runs,), whose
-    parameters `env_params` must be (the reset reads them; each step derives its mode's); `inputs_of(mode)` gives
-    the (modules, context) that follow the true mode (the oracle's module, the one-hot input), and each closed
-    window records the true mode at its close.
+    parameters `env_params` must be (the reset reads them; each step derives its mode's); `inputs_of(mode,
+    position)` gives the (modules, context) that follow the true mode (the oracle's module, the one-hot or value
+    input), and each closed window records the true mode at its close. A drifting `switch` starts at
+    `drift_state` = (position, steps so far) (runs,) and records the position too.
     """
     runs = key.shape[0]  # episodes in the batch (runs x n_envs)
     n_runs = runs // n_envs
@@ -406,9 +418,13 @@ def collect(
         table = hac.env.mode_table(switch.mode_set)
         skeys = jax.vmap(lambda k: jax.random.fold_in(k, 2))(key)
         # (mode, switches, module x mode steps): the mode process of every run; its env parameters are derived per step
-        sw = (mode, jnp.zeros((runs,), jnp.int32), jnp.zeros((runs, n_mod, switch.n_modes), jnp.int32))
+        drift = (jnp.zeros((runs,), jnp.float32), jnp.zeros((runs,), jnp.int32)) if drift_state is None else drift_state
+        sw = (mode, jnp.zeros((runs,), jnp.int32), jnp.zeros((runs, n_mod, switch.n_modes), jnp.int32), *drift)
         if windows is not None:
-            windows = {**windows, "true_mode": jnp.zeros(jax.tree_util.tree_leaves(windows)[0].shape[:2], jnp.int32)}
+            shape = jax.tree_util.tree_leaves(windows)[0].shape[:2]
+            windows = {**windows, "true_mode": jnp.zeros(shape, jnp.int32)}
+            if switch.drifts:
+                windows["true_position"] = jnp.zeros(shape, jnp.float32)
     else:
         sw = None
     # a test episode of the action test: its windows fill and close with the verdict alone (`Tracker.judge`)
@@ -424,9 +440,12 @@ def collect(
         running = ~core.done
         params, ctx, mods = env_params, context, current_modules(ts)
         if sw is not None:
-            m_now, n_sw, u_modes = sw
-            params = jax.vmap(lambda m: mode_params(table, m))(m_now)
-            follow_mods, ctx = inputs_of(m_now)
+            m_now, n_sw, u_modes, p_now, t = sw
+            if switch.drifts:
+                params = jax.vmap(lambda p: drift_params(table, p))(p_now)
+            else:
+                params = jax.vmap(lambda m: mode_params(table, m))(m_now)
+            follow_mods, ctx = inputs_of(m_now, p_now)
             mods = follow_mods if tracker is None else mods  # a detector chooses its own module
             u_modes = u_modes + (
                 jax.nn.one_hot(mods[:, moduled_level], n_mod, dtype=jnp.int32)[:, :, None]
@@ -437,10 +456,19 @@ def collect(
         core, rows, (o, a, o2) = jax.vmap(lambda *x: step(hac, *x, train))(agent, params, mods, ctx, core, rows)
         if sw is not None:  # the mode of the next step: a running episode may switch
             ks = jax.vmap(lambda k: jax.random.fold_in(k, it))(skeys)
-            nxt = jax.vmap(lambda k, m: switch_step(k, m, switch.n_modes, switch.switch_steps, switch.order))(ks, m_now)
-            nxt = jnp.where(running & ~core.done, nxt, m_now)
+            if switch.drifts:  # every step taken moves the position; the next episode goes on from it
+                d_step = lambda k, p, s: drift_step(k, p, s, switch.n_modes, switch.drift, switch.drift_steps)
+                pos = jnp.where(running, jax.vmap(d_step)(ks, p_now, t), p_now)
+                t = t + running.astype(jnp.int32)
+                nxt = nearest_mode(pos)
+            else:
+                pos = p_now
+                nxt = jax.vmap(lambda k, m: switch_step(k, m, switch.n_modes, switch.switch_steps, switch.order))(
+                    ks, m_now
+                )
+                nxt = jnp.where(running & ~core.done, nxt, m_now)
             n_sw = n_sw + (nxt != m_now).astype(jnp.int32)
-            sw = (nxt, n_sw, u_modes)
+            sw = (nxt, n_sw, u_modes, pos, t)
         if tracker is not None:
             ts = jax.vmap(lambda *x: tracker.observe(*x, record=learn_tracker or judging))(
                 ts, lead(o), lead(a), lead(o2), lead(running)
@@ -449,7 +477,7 @@ def collect(
                 full = jax.vmap(tracker.window_full)(ts)
                 ts, windows, n_windows = jax.lax.cond(
                     jnp.any(full),
-                    partial(close_windows, full, it, None if sw is None else m_now),
+                    partial(close_windows, full, it, truth(m_now, p_now) if sw is not None else None),
                     lambda args: args,
                     (ts, windows, n_windows),
                 )
@@ -457,13 +485,17 @@ def collect(
                 ts = judge_windows(jax.vmap(tracker.window_full)(ts), ts)
         return core, rows, ts, usage, windows, n_windows, it + 1, sw
 
+    def truth(mode_now, pos_now):
+        """What a window records of the true mode at its close (switches inside episodes)."""
+        return {"true_mode": mode_now, **({"true_position": pos_now} if switch.drifts else {})}
+
     def close_windows(full, it, true_mode, args):
         ts, windows, n_windows = args
         ks = jax.vmap(lambda k: jax.random.fold_in(k, it))(tkeys)
         ts = _where_runs(full, jax.vmap(tracker.update)(ts, ks), ts)
         rec = jax.vmap(tracker.window_record)(ts)
         if true_mode is not None:  # switches inside episodes: the true mode at the window's close
-            rec = {**rec, "true_mode": true_mode}
+            rec = {**rec, **true_mode}
         idx = jnp.where(full, n_windows, windows_cap)
         windows = jax.tree_util.tree_map(
             lambda w, r: jax.vmap(lambda wi, ri, ii: wi.at[ii].set(ri, mode="drop"))(w, r, idx),
@@ -492,7 +524,7 @@ def collect(
         pending = jax.vmap(tracker.window_pending)(ts)
         ts, windows, n_windows = jax.lax.cond(
             jnp.any(pending),
-            partial(close_windows, pending, it, None if sw is None else sw[0]),
+            partial(close_windows, pending, it, None if sw is None else truth(sw[0], sw[3])),
             lambda args: args,
             (ts, windows, n_windows),
         )
@@ -501,5 +533,6 @@ def collect(
     if train:
         rows = tuple(_unpack_rows(hac, i, r) for i, r in enumerate(rows))
     if sw is not None:
-        return Episode(core, rows, ts, usage, windows, n_windows, *sw)
+        drift = (sw[3], sw[4]) if switch.drifts else None
+        return Episode(core, rows, ts, usage, windows, n_windows, *sw[:3], drift=drift)
     return Episode(core, rows, ts, usage, windows, n_windows)

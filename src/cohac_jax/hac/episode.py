@@ -30,7 +30,8 @@ import jax.numpy as jnp
 
 from cohac_jax.config import TrainConfig
 from cohac_jax.envs import make_env
-from cohac_jax.envs.base import mode_params, within
+from cohac_jax.envs.base import drift_params, mode_params, within
+from cohac_jax.envs.modes import nearest_mode
 from cohac_jax.hac.acting import (
     Rows,
     StepSwitch,
@@ -68,16 +69,21 @@ class Wiring:
     moduled_level: int = 0
     oracle: bool = False  # the true mode chooses the moduled level's module
     onehot_levels: tuple[int, ...] = ()  # levels whose input gets a one-hot of the true mode
+    value_input: bool = False  # with a drift: those levels get the true position / (n_modes - 1) instead
     n_modes: int = 1
     switch: StepSwitch | None = None  # the mode switches at primitive training steps (`EnvConfig.switch_steps`)
 
 
-def _inputs(hac: Hac, wiring: Wiring, true_mode: Array):
-    """Per-run module ids (runs, L) and context (runs, C) for an episode in mode `true_mode` (runs,)."""
+def _inputs(hac: Hac, wiring: Wiring, true_mode: Array, position: Array | None = None):
+    """Per-run module ids (runs, L) and context (runs, C) for an episode in mode `true_mode` (runs,); a drift's
+    `position` (runs,) feeds a value input (a test episode, without one, sits at its mode)."""
     runs = true_mode.shape[0]
     modules = jnp.zeros((runs, hac.L), jnp.int32)
     if wiring.oracle:
         modules = modules.at[:, wiring.moduled_level].set(true_mode)
+    if wiring.value_input:
+        position = true_mode.astype(jnp.float32) if position is None else position
+        return modules, (position / max(wiring.n_modes - 1, 1))[:, None]
     c = wiring.n_modes if wiring.onehot_levels else 0
     context = jax.nn.one_hot(true_mode, wiring.n_modes)[:, :c]
     return modules, context
@@ -94,7 +100,11 @@ def train_episode(hac: Hac, wiring: Wiring, state: TrainState, env_params: PyTre
     With `wiring.switch` the episode starts in `state.env_mode` (not `true_mode`, the episode schedule's) and the
     mode may switch at its steps; `true_mode` in the metrics is then the mode it started in."""
     runs, N = true_mode.shape[0], n_envs
-    if wiring.switch is not None:
+    if wiring.switch is not None and wiring.switch.drifts:
+        table = hac.env.mode_table(wiring.switch.mode_set)
+        true_mode = nearest_mode(state.env_drift[0])
+        env_params = jax.vmap(lambda p: drift_params(table, p))(state.env_drift[0])
+    elif wiring.switch is not None:
         true_mode = state.env_mode
         env_params = jax.vmap(lambda m: mode_params(hac.env.mode_table(wiring.switch.mode_set), m))(true_mode)
     keys = jax.vmap(lambda k: jax.random.split(k, 4))(state.key)
@@ -121,6 +131,7 @@ def train_episode(hac: Hac, wiring: Wiring, state: TrainState, env_params: PyTre
         switch=wiring.switch,
         mode=true_mode,
         inputs_of=partial(_inputs, hac, wiring),
+        drift_state=state.env_drift,
     )
     core, rows = ep.core, ep.rows
     # per run: (N, ...) episodes
@@ -158,6 +169,8 @@ def train_episode(hac: Hac, wiring: Wiring, state: TrainState, env_params: PyTre
     if wiring.switch is not None:
         metrics["switches"] = per_ep(ep.switches)
         metrics["usage_modes"] = per_ep(ep.usage_modes)
+    if ep.drift is not None:  # where the drift stood when the episode started
+        metrics["drift_position"] = per_ep(state.env_drift[0])
     if wiring.tracker is not None:
         # the detector follows each run's first episode: its windows are logged with that episode
         first = lambda x: jnp.zeros((runs, N, *x.shape[1:]), x.dtype).at[:, 0].set(x)
@@ -168,6 +181,8 @@ def train_episode(hac: Hac, wiring: Wiring, state: TrainState, env_params: PyTre
     new = state.replace(agent=agent, tracker=ep.tracker, key=keys[:, 3], episode=state.episode + N)
     if wiring.switch is not None:
         new = new.replace(env_mode=ep.mode)
+    if ep.drift is not None:
+        new = new.replace(env_drift=ep.drift)
     return new, metrics
 
 

@@ -188,6 +188,7 @@ class TrainState:
     episode: Array  # training episodes done
     tracker: PyTree = None  # context-detector state (None without one)
     env_mode: PyTree = None  # the mode a run's next training episode starts in (switches at steps; else None)
+    env_drift: PyTree = None  # drift: each run's (position, steps so far) where its next training episode starts
 
 
 def init_agent(hac: Hac, key: Array) -> AgentState:

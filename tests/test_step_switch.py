@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 import pytest
+from matplotlib.figure import Figure
 
 from cohac_jax import plots as P
 from cohac_jax.config import ConfigError, EnvConfig, HacConfig
@@ -16,7 +17,8 @@ from cohac_jax.detector.config import DetectorConfig
 from cohac_jax.envs.modes import switch_step
 from cohac_jax.experiment import loop
 from cohac_jax.experiment.config import ExperimentConfig, ProtocolConfig
-from cohac_jax.plots.modes import trace_segments
+from cohac_jax.hac.acting import EVENTS
+from cohac_jax.plots.modes import mode_trace, trace_segments
 
 TINY_HAC = HacConfig(levels=2, horizon=6, hidden=(16,), batch_size=32, updates_per_episode=2, buffer_episodes=3)
 
@@ -90,12 +92,27 @@ def test_modes_switch_inside_episodes_and_carry_over(agent, tmp_path):
         # the steps of each mode add up to the episode
         per_mode = g[[c for c in g if "_mode_" in c]].to_numpy().sum(axis=1)
         np.testing.assert_array_equal(per_mode, g["length"].to_numpy())
+    # the per-step trace from each episode's change points: its module x mode steps are the table's, step for step
+    for run in (0, 1):
+        seg, _ = trace_segments(str(tmp_path / agent), run=run)
+        g = train[train["run"] == run]
+        assert (g["n_events"] <= EVENTS).all() and seg["end"].iloc[-1] == g["length"].sum()
+        steps = (seg["end"] - seg["start"]).groupby([seg["module"], seg["true_mode"]]).sum()
+        for (k, j), n in steps.items():
+            assert n == g[f"steps_module_{k}_mode_{j}"].sum(), (run, k, j)
+        assert steps.sum() == g["length"].sum()
     if agent == "oracle":  # its module follows the true mode at every step
         assert train["steps_module_0_mode_1"].sum() == 0 and train["steps_module_1_mode_0"].sum() == 0
         assert out["summary"]["detector_matched_accuracy"]["mean"] == 1.0
     else:  # each window records the true mode at its close
         assert set(out["windows"]["true_mode"]) == {0, 1}
-        # the preset's figure: success per mode of every agent; a mode trace is refused, not drawn wrong
+        # the preset's figure: success per mode of every agent; the mode trace of a run, switches and all
         assert os.path.getsize(P.FIGURES["per_mode"](str(tmp_path), tmp_path / "per_mode.png")) > 5_000
-        with pytest.raises(ValueError, match="no per-step true mode"):
-            trace_segments(str(tmp_path / agent))
+        per_seed = out["summary"]["detector_matched_accuracy"]["per_seed"]
+        for run in (0, 1):
+            fig = Figure()
+            info = mode_trace(fig.subplots(), str(tmp_path / agent), run=run)
+            assert info["accuracy"] == pytest.approx(per_seed[run], abs=1e-3)
+        # a table written before the change points existed is refused, not drawn wrong
+        with pytest.raises(ValueError, match="no per-step change points"):
+            trace_segments(train.drop(columns=["events", "n_events"]))

@@ -96,6 +96,12 @@ def train_rows(m: dict, seeds: tuple[int, ...], start: int, chunk: int) -> pd.Da
         for k in range(um.shape[-2]):
             for j in range(um.shape[-1]):
                 cols[f"steps_module_{k}_mode_{j}"] = um[..., k, j].reshape(-1)
+    if "events" in m:  # the episode's per-step trace as change points "step:true_mode:module;..." (plots.modes)
+        ev, count = m["events"].reshape(-1, *m["events"].shape[-2:]), m["n_events"].reshape(-1)
+        cols["n_events"] = count
+        cols["events"] = [
+            ";".join(f"{s}:{t}:{k}" for s, t, k in e[: min(c, len(e))]) for e, c in zip(ev, count, strict=True)
+        ]
     if "drift_position" in m:  # a drift: where it stood at the episode's start (true_mode is the nearest mode)
         cols["drift_position"] = m["drift_position"].reshape(-1)
     for key, v in m.items():

@@ -319,6 +319,9 @@ def _where_runs(mask: Array, new: PyTree, old: PyTree) -> PyTree:
     return jax.tree_util.tree_map(lambda n, o: jnp.where(mask.reshape((-1,) + (1,) * (n.ndim - 1)), n, o), new, old)
 
 
+EVENTS = 64  # per-step changes (true mode or acting module) an episode of a `StepSwitch` run records, at most
+
+
 @dataclass(frozen=True)
 class StepSwitch:
     """The mode changing at primitive steps inside an episode (static). `switch_steps` (`EnvConfig.switch_steps`):
@@ -354,6 +357,9 @@ class Episode:
     usage_modes: Array | None = None
     # with a drifting `StepSwitch`: each run's (position, steps so far) at the episode's end
     drift: tuple | None = None
+    # with a `StepSwitch`: each step where the true mode or the acting module changed, (runs, EVENTS, 3) rows of
+    # (step in the episode, true mode, module) from step 0 on, and how many there were (runs,) (beyond EVENTS: lost)
+    events: tuple | None = None
 
 
 def collect(
@@ -420,6 +426,13 @@ def collect(
         # (mode, switches, module x mode steps): the mode process of every run; its env parameters are derived per step
         drift = (jnp.zeros((runs,), jnp.float32), jnp.zeros((runs,), jnp.int32)) if drift_state is None else drift_state
         sw = (mode, jnp.zeros((runs,), jnp.int32), jnp.zeros((runs, n_mod, switch.n_modes), jnp.int32), *drift)
+        # the per-step trace as change points: (rows, count, last (mode, module))
+        ev = (
+            jnp.zeros((runs, EVENTS, 3), jnp.int32),
+            jnp.zeros((runs,), jnp.int32),
+            jnp.full((runs, 2), -1, jnp.int32),
+        )
+        sw = (*sw, *ev)
         if windows is not None:
             shape = jax.tree_util.tree_leaves(windows)[0].shape[:2]
             windows = {**windows, "true_mode": jnp.zeros(shape, jnp.int32)}
@@ -440,7 +453,7 @@ def collect(
         running = ~core.done
         params, ctx, mods = env_params, context, current_modules(ts)
         if sw is not None:
-            m_now, n_sw, u_modes, p_now, t = sw
+            m_now, n_sw, u_modes, p_now, t, ev_rows, ev_n, ev_last = sw
             if switch.drifts:
                 params = jax.vmap(lambda p: drift_params(table, p))(p_now)
             else:
@@ -453,6 +466,13 @@ def collect(
                 * running[:, None, None]
             )
         usage = usage + jax.nn.one_hot(mods[:, moduled_level], n_mod, dtype=jnp.int32) * running[:, None]
+        if sw is not None:  # a change point of the trace: the true mode or the acting module differs from the last
+            now = jnp.stack([m_now, mods[:, moduled_level]], axis=1)
+            changed = running & jnp.any(now != ev_last, axis=1)
+            row = jnp.concatenate([core.steps[:, None], now], axis=1)
+            at = jnp.where(changed, ev_n, EVENTS)
+            ev_rows = jax.vmap(lambda b, i, r: b.at[i].set(r, mode="drop"))(ev_rows, at, row)
+            ev_n, ev_last = ev_n + changed.astype(jnp.int32), jnp.where(changed[:, None], now, ev_last)
         core, rows, (o, a, o2) = jax.vmap(lambda *x: step(hac, *x, train))(agent, params, mods, ctx, core, rows)
         if sw is not None:  # the mode of the next step: a running episode may switch
             ks = jax.vmap(lambda k: jax.random.fold_in(k, it))(skeys)
@@ -468,7 +488,7 @@ def collect(
                 )
                 nxt = jnp.where(running & ~core.done, nxt, m_now)
             n_sw = n_sw + (nxt != m_now).astype(jnp.int32)
-            sw = (nxt, n_sw, u_modes, pos, t)
+            sw = (nxt, n_sw, u_modes, pos, t, ev_rows, ev_n, ev_last)
         if tracker is not None:
             ts = jax.vmap(lambda *x: tracker.observe(*x, record=learn_tracker or judging))(
                 ts, lead(o), lead(a), lead(o2), lead(running)
@@ -534,5 +554,5 @@ def collect(
         rows = tuple(_unpack_rows(hac, i, r) for i, r in enumerate(rows))
     if sw is not None:
         drift = (sw[3], sw[4]) if switch.drifts else None
-        return Episode(core, rows, ts, usage, windows, n_windows, *sw[:3], drift=drift)
+        return Episode(core, rows, ts, usage, windows, n_windows, *sw[:3], drift=drift, events=(sw[5], sw[6]))
     return Episode(core, rows, ts, usage, windows, n_windows)

@@ -169,6 +169,7 @@ def train_episode(hac: Hac, wiring: Wiring, state: TrainState, env_params: PyTre
     if wiring.switch is not None:
         metrics["switches"] = per_ep(ep.switches)
         metrics["usage_modes"] = per_ep(ep.usage_modes)
+        metrics["events"], metrics["n_events"] = per_ep(ep.events[0]), per_ep(ep.events[1])
     if ep.drift is not None:  # where the drift stood when the episode started
         metrics["drift_position"] = per_ep(state.env_drift[0])
     if wiring.tracker is not None:

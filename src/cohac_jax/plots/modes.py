@@ -83,12 +83,30 @@ def _match(pred: np.ndarray, true: np.ndarray, weight: np.ndarray, n_modes: int)
     return {int(i): int(j) for i, j in zip(rows, cols, strict=True) if conf[i, j] > 0}
 
 
-# a trace draws the true mode span by span; with switches inside episodes the tables hold it per episode start and
-# per window close only, and a trace of those would misplace every switch by up to a window
+# a trace draws the true mode span by span; with switches inside episodes train.csv records each episode's change
+# points (`events`); a table without them (written before they were) holds the true mode per episode start and per
+# window close only, and a trace of those would misplace every switch by up to a window
 _NO_STEP_TRUTH = (
-    "the modes switch inside episodes and no per-step true mode is recorded; the matched accuracy (from the module x "
-    "mode step counts) is exact"
+    "the modes switch inside episodes and this train table has no per-step change points ('events'); the matched "
+    "accuracy (from the module x mode step counts) is exact"
 )
+
+
+def event_segments(train: pd.DataFrame, run: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(edges, true mode, module) of one run's per-step trace from train.csv's change points (`events`,
+    "step:true_mode:module;..." per episode, from step 0), on the global-step axis. An episode whose changes
+    overflowed the record (`n_events` beyond those written) keeps its last recorded segment to its end."""
+    eps = global_steps(train, run)
+    r = col(train, "run")
+    df = (train if r is None else train[train[r] == run]).drop_duplicates(subset=["episode"], keep="last")
+    text = df.sort_values("episode")["events"].fillna("").astype(str).to_numpy()
+    starts, true, mod = [], [], []
+    for g0, items in zip(eps["start"].to_numpy(), text, strict=True):
+        for item in filter(None, items.split(";")):
+            s, m, k = (int(x) for x in item.split(":"))
+            starts.append(g0 + s), true.append(m), mod.append(k)
+    edges = np.asarray([*starts, eps["end"].to_numpy()[-1]], np.float64)
+    return edges, np.asarray(true, np.int64), np.asarray(mod, np.int64)
 
 
 def trace_segments(
@@ -100,7 +118,8 @@ def trace_segments(
     its close until the next window closes; before the first window module 0 acts), a train table (the
     episode's `active_module`, the module that acted most, over the whole episode) or a results directory
     / loaded results (windows preferred). Windows need `train` for the step axis; without it a window
-    spans `window` steps (or 1, giving a window-index axis).
+    spans `window` steps (or 1, giving a window-index axis). A train table of a run whose modes switch inside
+    episodes gives the exact per-step trace from its change points (`events`, `event_segments`), windows or not.
 
     Returns (segments with columns start, end, true_mode, module, predicted, wrong; mapping module -> mode).
     `predicted` is the matched mode, or n_modes + j for the j-th unmatched module; segments of unknown
@@ -119,9 +138,11 @@ def trace_segments(
         train = res["train"] if train is None else train
         if len(res["windows"]) and col(res["windows"], "active"):
             windows = res["windows"]
-    if train is not None and col(train, "switches"):
+    if train is not None and col(train, "switches") and not col(train, "events"):
         raise ValueError(_NO_STEP_TRUTH)
-    if windows is not None:
+    if train is not None and col(train, "events"):  # switches inside episodes: the exact per-step trace
+        edges, true, mod = event_segments(train, run)
+    elif windows is not None:
         r = col(windows, "run")
         w = windows if r is None else windows[windows[r] == run]
         act = w[col(w, "active")].to_numpy(np.int64)

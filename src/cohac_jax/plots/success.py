@@ -25,6 +25,7 @@ from cohac_jax.plots.data import (
     max_length,
     mode_label,
 )
+from cohac_jax.plots.modes import mode_trace
 from cohac_jax.plots.style import _band, _colors, _display, _new, _panel, _save, finish, plot_band
 
 log = logging.getLogger(__package__)  # the package's logger: warnings read `cohac_jax.plots` as before the split
@@ -155,18 +156,29 @@ def fig_5_9(preset: Source, out: str | os.PathLike, stat: str = "mean") -> str:
     return _per_mode(pick, out, "Figure 5.9: CoHAC vs perfect context detector", stat)
 
 
+TRACE_SPAN = 20_000  # primitive steps of a per-mode figure's mode trace
+
+
 def fig_per_mode(preset: Source, out: str | os.PathLike, stat: str = "mean") -> str:
-    """Every agent of a preset: success overall and episode length (top), success per mode (bottom)."""
+    """Every agent of a preset: success overall and episode length (top), success per mode (middle); where the
+    modes switch inside episodes, each detector agent's mode trace of its first run, step by step (bottom)."""
     found = discover(preset)
-    return _per_mode(Pick(found, [(k, ()) for k in found], "per-mode"), out, "Test success per mode", stat)
+    pick = Pick(found, [(k, ()) for k in found], "per-mode")
+    traced = {
+        k: r
+        for k, r in pick.runs.items()
+        if col(r["train"], "events") and len(r["windows"]) and col(r["windows"], "active")
+    }
+    return _per_mode(pick, out, "Test success per mode", stat, traced)
 
 
-def _per_mode(pick: Pick, out, title: str, stat: str) -> str:
+def _per_mode(pick: Pick, out, title: str, stat: str, traced: Mapping[str, Any] | None = None) -> str:
     cfg = pick.any_config()
     n = max([_n_modes(r["config"] or cfg, r) for r in pick.runs.values()] or [_n_modes(cfg)])
-    fig = Figure(figsize=(max(11.2, 4.0 * n), 8.4), dpi=110, layout="constrained")
+    rows = 3 if traced else 2
+    fig = Figure(figsize=(max(11.2, 4.0 * n), 4.2 * rows), dpi=110, layout="constrained")
     FigureCanvasAgg(fig)
-    top, bottom = fig.subfigures(2, 1)
+    top, bottom, *last = fig.subfigures(rows, 1)
     a = top.subplots(1, 2)
     success_over_training(a[0], pick.runs, stat=stat)
     _panel(a[0], "a", "Success rate, all modes")
@@ -176,6 +188,14 @@ def _per_mode(pick: Pick, out, title: str, stat: str) -> str:
     for m in range(n):
         success_over_training(b[m], pick.runs, mode=m, stat=stat, legend=m == 0)
         _panel(b[m], chr(ord("c") + m), f"Success rate in {mode_label(cfg, m)}")
+    axes = np.atleast_1d(last[0].subplots(1, len(traced))) if traced else []
+    for i, (ax, (label, res)) in enumerate(zip(axes, (traced or {}).items(), strict=True)):
+        info = mode_trace(ax, res, run=0, n_modes=n, title=False)
+        if len(info["segments"]):  # the last TRACE_SPAN steps, where single switches inside episodes show
+            end = float(info["segments"]["end"].iloc[-1])
+            ax.set_xlim(max(0.0, end - TRACE_SPAN), end)
+        what = f"run 0, last {TRACE_SPAN:,} steps (matched {info['accuracy']:.3f})"
+        _panel(ax, chr(ord("c") + n + i), f"{_display(label)}, {what}")
     return _save(fig, out, f"{title}: {env_title(cfg, n)}", pick.missing)
 
 

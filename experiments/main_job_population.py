@@ -36,6 +36,8 @@ ROUND1 = {
 LR = {"hac.actor_lr": 3e-4, "hac.critic_lr": 3e-4}
 LR5 = {"hac.actor_lr": 5e-4, "hac.critic_lr": 5e-4}
 LR2 = {"hac.actor_lr": 2e-3, "hac.critic_lr": 2e-3}
+LR15 = {"hac.actor_lr": 1.5e-3, "hac.critic_lr": 1.5e-3}
+LR3 = {"hac.actor_lr": 3e-3, "hac.critic_lr": 3e-3}
 N5 = {"hac.noise": 0.05}
 # group -> (overrides of the group's shapes, {candidate: traced settings})
 GROUPS: dict[str, tuple[list[str], dict[str, dict]]] = {
@@ -96,6 +98,32 @@ GROUPS: dict[str, tuple[list[str], dict[str, dict]]] = {
             "lr1.5e-3_noise0.05": {"hac.actor_lr": 1.5e-3, "hac.critic_lr": 1.5e-3, **N5},
         },
     ),
+    # the preset's learning against clipped double Q and LayerNorm, on fresh seeds (--first-seed 300)
+    **{
+        f"stab_{name}": (
+            ["hac.lr_decay_updates=40000", "hac.lr_final=0.1", *shape],
+            {"lr1.5e-3_noise0.05": {**LR15, **N5}, "lr3e-3_noise0.05": {**LR3, **N5}},
+        )
+        for name, shape in {
+            "preset": [],
+            "dq": ["hac.double_q=true"],
+            "ln_critic": ["hac.layer_norm=critic"],
+            "ln_both": ["hac.layer_norm=both"],
+            "ln_critic_dq": ["hac.layer_norm=critic", "hac.double_q=true"],
+        }.items()
+    },
+    # the decay's end and length, and random actions, over 1200 episodes on fresh seeds (--first-seed 400)
+    "sched_preset": (
+        ["hac.lr_decay_updates=40000", "hac.lr_final=0.1"],
+        {
+            "lr1.5e-3_noise0.05": {**LR15, **N5},
+            "rap0.1": {**LR15, **N5, "hac.random_action_prob": 0.1},
+            "rap0.3": {**LR15, **N5, "hac.random_action_prob": 0.3},
+        },
+    ),
+    "sched_final0.02": (["hac.lr_decay_updates=40000", "hac.lr_final=0.02"], {"lr1.5e-3_noise0.05": {**LR15, **N5}}),
+    "sched_decay80k": (["hac.lr_decay_updates=80000", "hac.lr_final=0.05"], {"lr1.5e-3_noise0.05": {**LR15, **N5}}),
+    "sched_decay20k": (["hac.lr_decay_updates=20000", "hac.lr_final=0.1"], {"lr1.5e-3_noise0.05": {**LR15, **N5}}),
 }
 
 

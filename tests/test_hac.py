@@ -195,6 +195,7 @@ def test_batch_runs_are_independent_and_deterministic():
         ("subgoal_test_prob", -0.1),
         ("batch_size", 0),
         ("double_q", "yes"),
+        ("layer_norm", "actor"),
         ("lr_decay_updates", -1),
         ("lr_final", 1.5),
     ],
@@ -288,3 +289,28 @@ def test_learning_rate_decay_scales_each_modules_step_by_its_own_update_count():
         np.allclose(np.asarray(f), np.asarray(g))
         for f, g in zip(jax.tree_util.tree_leaves(full.actor), jax.tree_util.tree_leaves(got.actor), strict=True)
     )
+
+
+@pytest.mark.parametrize("layer_norm", ["critic", "both"])
+def test_layer_norm_normalises_each_hidden_layer_of_the_chosen_networks(layer_norm):
+    """hac.layer_norm: the chosen networks get one LayerNorm per hidden layer, and a layer's output then has zero
+    mean and unit variance over its units before the ReLU, whatever the input's scale; "off" keeps HAC's MLPs."""
+    from cohac_jax.hac.ddpg import LevelNets
+
+    kw = dict(obs_dim=3, goal_dim=2, action_dim=1, half_range=(2.0,), offset=(0.0,), hidden=(8, 8), q_bound=5.0)
+    ac = LevelNets(**kw, layer_norm=layer_norm).init(jax.random.PRNGKey(0))
+    plain = LevelNets(**kw).init(jax.random.PRNGKey(0))
+    norms = lambda p: sorted(k for k in p["params"]["MLP_0"] if k.startswith("LayerNorm"))
+    assert norms(jax.tree_util.tree_map(lambda x: x[0], ac.critic)) == ["LayerNorm_0", "LayerNorm_1"]
+    assert norms(ac.actor) == (["LayerNorm_0", "LayerNorm_1"] if layer_norm == "both" else [])
+    assert norms(plain.actor) == [] and norms(jax.tree_util.tree_map(lambda x: x[0], plain.critic)) == []
+    # normalised, the first hidden layer forgets its input's scale: a critic reads x and 10 x alike where x is large
+    # (its bias negligible), while HAC's plain critic's output grows with the scale
+    unbounded = dict(kw, q_bound=None)
+    k = jax.random.split(jax.random.PRNGKey(1), 3)
+    x, a, g = (jax.random.normal(kk, (64, d)) * 1e4 for kk, d in zip(k, (3, 1, 2), strict=True))
+    for norm, same in ((layer_norm, True), ("off", False)):
+        nets = LevelNets(**unbounded, layer_norm=norm)
+        c = nets.init(jax.random.PRNGKey(0)).critic
+        q1, q10 = np.asarray(nets.q(c, x, a, g)), np.asarray(nets.q(c, 10 * x, 10 * a, 10 * g))
+        assert np.allclose(q1, q10, rtol=1e-3, atol=1e-3) == same

@@ -58,6 +58,7 @@ NEUTRAL_FIELDS: dict[tuple[str, str], Any] = {
     ("detector", "action_gain_floor"): 0.0,  # rho's denominator without a floor
     ("hac", "lr_decay_updates"): 0,  # constant learning rates
     ("hac", "lr_final"): 0.1,  # read only with a decay
+    ("hac", "layer_norm"): "off",  # HAC's plain MLPs
 }
 
 

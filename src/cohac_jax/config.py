@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 MATMUL_PRECISIONS = ("float32", "tf32", "bfloat16")
+LAYER_NORMS = ("off", "critic", "both")
 
 
 class ConfigError(ValueError):
@@ -196,6 +197,8 @@ class HacConfig(_Base):
     # updates, then stay there (0: constant rates, as in HAC)
     lr_decay_updates: int = 0
     lr_final: float = 0.1
+    # LayerNorm before each hidden ReLU: "off" (HAC), "critic" (the critics only) or "both" (actors too)
+    layer_norm: str = "off"
 
     def __post_init__(self) -> None:
         if isinstance(self.hidden, list):
@@ -221,6 +224,7 @@ class HacConfig(_Base):
         _int(self, "steps_per_iteration", 1, 64)
         _int(self, "lr_decay_updates", 0)
         _float(self, "lr_final", 0.0, 1.0)
+        _choice(self, "layer_norm", LAYER_NORMS)
         for name in ("target_networks", "double_q"):
             if not isinstance(getattr(self, name), bool):
                 _fail("HacConfig", name, getattr(self, name), "True or False")

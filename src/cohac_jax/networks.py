@@ -19,11 +19,13 @@ def _shifted(init):
 class MLP(nn.Module):
     hidden: Sequence[int]
     out: int
+    layer_norm: bool = False  # LayerNorm before each hidden ReLU (bounds the features an update can blow up)
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         for h in self.hidden:
-            x = nn.relu(nn.Dense(h)(x))
+            x = nn.Dense(h)(x)
+            x = nn.relu(nn.LayerNorm()(x) if self.layer_norm else x)
         return nn.Dense(self.out, kernel_init=_shifted(_final_init), bias_init=_shifted(_final_init))(x)
 
 
@@ -32,10 +34,11 @@ class Actor(nn.Module):
 
     hidden: Sequence[int]
     action_dim: int
+    layer_norm: bool = False
 
     @nn.compact
     def __call__(self, obs: jax.Array, goal: jax.Array, half_range: jax.Array, offset: jax.Array) -> jax.Array:
-        x = MLP(self.hidden, self.action_dim)(jnp.concatenate([obs, goal], axis=-1))
+        x = MLP(self.hidden, self.action_dim, self.layer_norm)(jnp.concatenate([obs, goal], axis=-1))
         return jnp.tanh(x) * half_range + offset
 
 
@@ -45,10 +48,11 @@ class Critic(nn.Module):
 
     hidden: Sequence[int]
     q_bound: float | None
+    layer_norm: bool = False
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array, goal: jax.Array) -> jax.Array:
-        x = MLP(self.hidden, 1)(jnp.concatenate([obs, action, goal], axis=-1))[..., 0]
+        x = MLP(self.hidden, 1, self.layer_norm)(jnp.concatenate([obs, action, goal], axis=-1))[..., 0]
         if self.q_bound is None:
             return x
         q_offset = -jnp.log(self.q_bound / 0.067 - 1.0)

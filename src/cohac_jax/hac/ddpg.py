@@ -90,14 +90,15 @@ class LevelNets:
     target_networks: bool = False
     lr_decay_updates: int = 0  # 0: constant learning rates
     lr_final: float = 0.1
+    layer_norm: str = "off"  # "off" | "critic" | "both" (HacConfig.layer_norm)
 
     @property
     def actor(self) -> Actor:
-        return Actor(self.hidden, self.action_dim)
+        return Actor(self.hidden, self.action_dim, self.layer_norm == "both")
 
     @property
     def critic(self) -> Critic:
-        return Critic(self.hidden, self.q_bound)
+        return Critic(self.hidden, self.q_bound, self.layer_norm != "off")
 
     # --- forward passes ---------------------------------------------------------------------
     def act(self, actor_params: dict, obs: jax.Array, goal: jax.Array) -> jax.Array:

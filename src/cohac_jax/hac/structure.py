@@ -99,6 +99,7 @@ def build(
             target_networks=cfg.target_networks,
             lr_decay_updates=cfg.lr_decay_updates,
             lr_final=cfg.lr_final,
+            layer_norm=cfg.layer_norm,
         )
         thresholds = env.end_goal_thresholds if top else env.subgoal_thresholds
         # a training call of level i makes at most H attempts, and is called at most H^(L-1-i) times

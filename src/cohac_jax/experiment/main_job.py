@@ -77,8 +77,8 @@ def _fmt(mean: float, half: float) -> str:
 def verdict(run_dir: str) -> str:
     """Per agent and mode: final test success with its 95% t-interval over seeds; for agents with a detector,
     its matched accuracy and switch delays; then whether the run shows the effect (CoHAC >= 0.8 in every
-    mode, HAC <= 0.5 in some mode), judged per seed: yes when more than half the seeds show it. A mean over 3 seeds
-    is sunk by one weak seed, and about one CoHAC seed in seven is weak (docs/results/main_job_population.md)."""
+    mode, HAC <= 0.5 in some mode), judged per seed: yes when more than half the seeds show it. A mean over the
+    seeds is sunk by one weak seed, and about one CoHAC seed in six is weak (docs/results/main_job_population.md)."""
     lines, tests = [], {}
     for label, d in agent_dirs(run_dir).items():
         r = R.load(d)

@@ -18,19 +18,23 @@
 # for the grid. To time on an idle card, let it wait for the grid:
 #   SIDE="bash experiments/gpu_ant_bench.sh /tmp/detached/side" bash experiments/gpu_detached.sh start 540 ...
 #   SIDE='while kill -0 $(cat /tmp/detached/pid); do sleep 5; done; bash experiments/gpu_ant_bench.sh ...' ...
-# What .whl must hold: the pendulum presets need only optuna and its dependencies (`import cohac_jax` imports
-# optuna; MuJoCo, MJX and Brax are imported only for the ant). With the committed tree at about 34 MB, the full set of
-# ../shared/tools/offline-wheels.sh (39 MB) no longer fits the device's 64 MiB carry; the small set (7 MB) does:
+# What .whl must hold: the pendulum presets need only optuna and its dependencies for `cohac_jax.search`
+# (`import cohac_jax` does not import it; MuJoCo, MJX and Brax are imported only for the ant). The device's 64 MiB carry
+# holds the committed tree (about 55 MB) and the wheels. The optuna set (7 MB) fits:
 #   python3 -m pip download --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
 #     --platform manylinux_2_28_x86_64 --platform manylinux2014_x86_64 -d .whlp \
 #     optuna alembic sqlalchemy colorlog mako greenlet pyyaml markupsafe
 #   call: mkdir -p .whl && cp .whlp/*.whl .whl/ && bash experiments/gpu_detached.sh start ...   (carry [".whlp"])
-# The ant's presets (fig5_4, fig5_8) need beside those the MuJoCo set (18 MB; with the tree, about 50 MB in all,
-# inside the carry; the versions of the CPU records, which ran on the GPU image's jax 0.11.2 on 2026-12-25):
+# The ant's presets (fig5_4, fig5_8) need the MuJoCo set instead (19 MB as published: too large beside the tree;
+# 9.9 MB slimmed by experiments/slim_wheels.py; the versions of the CPU records, which ran on the GPU image's
+# jax 0.11.2 on 2026-12-25):
 #   python3 -m pip download --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
-#     --platform manylinux_2_28_x86_64 --platform manylinux_2_27_x86_64 --platform manylinux2014_x86_64 -d .whl \
-#     mujoco==4.2.0 mujoco-core==4.2.0 mujoco-mjx==4.2.0 trimesh glfw pyopengl brax==0.14.2
-#   (brax ships the ant's asset, which `envs/ant_reacher.py` reads without importing brax; carry [".whl"])
+#     --platform manylinux_2_28_x86_64 --platform manylinux_2_27_x86_64 --platform manylinux2014_x86_64 -d DIR \
+#     mujoco==4.2.0 mujoco-core==4.2.0 mujoco-mjx==4.2.0 trimesh==5.2.5 brax==0.14.2
+#   python experiments/slim_wheels.py DIR .whla
+#   call: mkdir -p .whl && cp .whla/*.whl .whl/ && bash experiments/gpu_detached.sh start ...   (carry [".whla"])
+#   (brax ships the ant's asset, which `envs/ant_reacher.py` reads without importing brax; rendering would need glfw
+#   and pyopengl beside them)
 set -u
 mode=${1:?start|poll}; wait_s=${2:?seconds}; shift 2
 RET=/tmp/detached

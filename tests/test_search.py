@@ -271,3 +271,19 @@ def test_cli_search_errors_before_compiling(monkeypatch):
     ]:
         res = runner.invoke(app, ["search", "--preset", "quick", "--smoke", *args])
         assert res.exit_code == 2 and message in res.output, res.output
+
+
+def test_training_imports_no_optuna_and_search_loads_it_at_first_use():
+    """`cohac_jax.search` is imported at its first use: a machine without Optuna (the GPU image) imports the package
+    and its CLI, and only the search itself then needs Optuna."""
+    code = (
+        "import sys; sys.modules['optuna'] = None\n"  # as if Optuna were not installed
+        "import cohac_jax, cohac_jax.cli.main, cohac_jax.grid.driver\n"
+        "try:\n    cohac_jax.search\nexcept ImportError:\n    print('no optuna, no search')\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().endswith("no optuna, no search")
+    assert cohac_jax.search is S.search
+    with pytest.raises(AttributeError, match="no attribute 'serach'"):
+        cohac_jax.serach  # noqa: B018

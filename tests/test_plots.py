@@ -372,3 +372,26 @@ def test_the_default_detector_is_drawn_beside_the_thesis_detector(tmp_path, monk
         make_results(tmp_path / "with" / a, a, n_modes=n, seed=10 + i, windows=a != "oracle")
     check_png(P.FIGURES[fid](str(tmp_path / "with"), tmp_path / "b.png"))
     assert any("default detector" in t for t in legends)
+
+
+@pytest.mark.parametrize("drift", ["off", "linear"])
+def test_the_per_mode_figure_names_the_oracle_by_what_it_is_fed(tmp_path, monkeypatch, drift):
+    # under a drift the oracle is fed the position, not a mode
+    legends: list[str] = []
+    save = Figure.savefig
+    monkeypatch.setattr(
+        Figure,
+        "savefig",
+        lambda fig, *a, **k: (
+            legends.extend(t.get_text() for ax in fig.axes if ax.get_legend() for t in ax.get_legend().get_texts()),
+            save(fig, *a, **k),
+        )[1],
+    )
+    for i, a in enumerate(["cohac", "oracle"]):
+        d = make_results(tmp_path / a, a, seed=i, windows=a != "oracle")
+        cfg = json.load(open(os.path.join(d, "config.json")))
+        cfg["env"]["drift"] = drift
+        json.dump(cfg, open(os.path.join(d, "config.json"), "w"))
+    check_png(success.fig_per_mode(str(tmp_path), tmp_path / "m.png"))
+    want = "Oracle (true position)" if drift != "off" else "Oracle (true mode)"
+    assert want in legends and not ({"Oracle (true position)", "Oracle (true mode)"} - {want}) & set(legends)

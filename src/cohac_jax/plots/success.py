@@ -21,6 +21,7 @@ from cohac_jax.plots.data import (
     as_results,
     col,
     discover,
+    env_of,
     env_title,
     max_length,
     mode_label,
@@ -179,14 +180,16 @@ def _per_mode(pick: Pick, out, title: str, stat: str, traced: Mapping[str, Any] 
     fig = Figure(figsize=(max(11.2, 4.0 * n), 4.2 * rows), dpi=110, layout="constrained")
     FigureCanvasAgg(fig)
     top, bottom, *last = fig.subfigures(rows, 1)
+    # under a drift the oracle is fed the drift's position, not a mode (envs.modes.drift_step)
+    names = {"oracle": "Oracle (true position)"} if env_of(cfg).get("drift", "off") != "off" else None
     a = top.subplots(1, 2)
-    success_over_training(a[0], pick.runs, stat=stat)
+    success_over_training(a[0], pick.runs, stat=stat, names=names)
     _panel(a[0], "a", "Success rate, all modes")
-    length_over_training(a[1], pick.runs, stat=stat)
+    length_over_training(a[1], pick.runs, stat=stat, names=names)
     _panel(a[1], "b", "Episodic length")
     b = np.atleast_1d(bottom.subplots(1, n, sharey=True))
     for m in range(n):
-        success_over_training(b[m], pick.runs, mode=m, stat=stat, legend=m == 0)
+        success_over_training(b[m], pick.runs, mode=m, stat=stat, legend=m == 0, names=names)
         _panel(b[m], chr(ord("c") + m), f"Success rate in {mode_label(cfg, m)}")
     axes = np.atleast_1d(last[0].subplots(1, len(traced))) if traced else []
     for i, (ax, (label, res)) in enumerate(zip(axes, (traced or {}).items(), strict=True)):

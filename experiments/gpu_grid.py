@@ -65,6 +65,9 @@ def main() -> None:
     ap.add_argument("--procs", type=int, default=None, help="worker processes (default 1: a thread per program)")
     ap.add_argument("--set", dest="sets", action="append", default=[], help="SECTION.FIELD=VALUE for every agent")
     ap.add_argument("--smoke", action="store_true", help="the presets' -smoke variants (a CPU check)")
+    ap.add_argument(
+        "--pack", action="store_true", help="agents that differ only in traced fields share one program (plan.Spec)"
+    )
     ap.add_argument("--mps", action="store_true", help="run the workers under CUDA MPS (untested; see mps_start)")
     ap.add_argument(
         "--no-precompile",
@@ -76,7 +79,8 @@ def main() -> None:
     a = ap.parse_args()
     mps = mps_start() if a.mps else None
     names = tuple(p + ("-smoke" if a.smoke else "") for p in a.presets.split(",") if p)
-    spec = plan.Spec(names, a.seeds, a.episodes, tuple(a.sets), tuple(x for x in a.agents.split(",") if x))
+    agents = tuple(x for x in a.agents.split(",") if x)
+    spec = plan.Spec(names, a.seeds, a.episodes, tuple(a.sets), agents, a.pack)
     os.makedirs(a.ret, exist_ok=True)
     archive = os.path.join(a.ret, "grid.tar.gz")
     t = time.time()

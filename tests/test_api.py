@@ -69,6 +69,15 @@ def test_population_rejects_bad_settings():
         cfg.replace(population=({"detector.phi": 2.0},))
     with pytest.raises(cohac_jax.ConfigError, match="population"):
         cfg.replace(population=(0.3,))
+    # the window test as per-run data exists for the softmax detector without the persistent buffer only
+    hac = cohac_jax.presets.get("quick-smoke").runs[1][1]
+    with pytest.raises(cohac_jax.ConfigError, match=r"population\[0\].*spawn_test.*softmax"):
+        hac.replace(population=({"detector.spawn_test": "thesis"},))
+    with pytest.raises(cohac_jax.ConfigError, match=r"population\[1\].*persistent_buffer"):
+        buffered = cfg.replace(agent="cohac_buffer", detector=cfg.detector.replace(persistent_buffer=True))
+        buffered.replace(population=({}, {"detector.close_at_episode_end": True}))
+    with pytest.raises(cohac_jax.ConfigError, match="action_rows"):
+        cfg.replace(population=({"detector.action_rows": [-1]},))
 
 
 def test_population_with_shape_changing_fields_runs_one_program_per_group():

@@ -8,6 +8,7 @@ test_agents' programs (the same worker: conftest.SHARED_WORKER).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import tarfile
@@ -16,7 +17,7 @@ import pandas as pd
 import pytest
 
 from cohac_jax.config import ConfigError
-from cohac_jax.experiment import agents, config, loop
+from cohac_jax.experiment import agents, config, loop, presets
 from cohac_jax.experiment import programs as protocol
 from cohac_jax.experiment.loop import RunDirError
 from cohac_jax.grid import driver as grid
@@ -242,3 +243,56 @@ def test_deadline_stops_cleanly_and_resume_finishes(tiny_grid, tmp_path):
         a, b = (pd.read_csv(os.path.join(x, name)) for x in (d, full))
         f = a.select_dtypes("float").columns
         pd.testing.assert_frame_equal(a.astype(dict.fromkeys(f, "float32")), b.astype(dict.fromkeys(f, "float32")))
+
+
+def test_a_packed_grid_gives_each_variant_the_tables_it_gives_alone(tmp_path):
+    """`--pack`: fig5_3-smoke's cohac (the thesis's window test) and cohac_action (the action test) differ only in
+    what a population carries per run, so they train as one program of 4 runs; each variant's folder gets its own
+    tables and summary, equal to the variant trained alone, but the windows' reported loss (both tests run at every
+    window step, and XLA may fuse that mean differently: 1 ulp seen)."""
+    import numpy as np
+
+    spec = plan.Spec(("fig5_3-smoke",), 2, None, TINY, ("cohac", "cohac_action"), pack=True)
+    jobs = plan.resolve(spec)
+    assert [j.name for j in jobs] == ["fig5_3-smoke-cohac+fig5_3-smoke-cohac_action"]
+    assert [(m.label, m.setting) for m in jobs[0].members] == [("cohac", 0), ("cohac_action", 1)]
+    assert jobs[0].config.runs == 4 and jobs[0].config.mixed_test
+    out = str(tmp_path / "g")
+    rec = grid.run_grid(spec, out, checkpoint=False, figures=False, echo=lambda *_: None, poll_s=0.2, progress=False)
+    assert rec["finished"] and not rec["failed"]
+    for m in jobs[0].members:
+        d = os.path.join(out, "fig5_3-smoke", m.label)
+        alone = loop.run(m.config, out=str(tmp_path / m.label), progress=False, checkpoint=False)
+        for name in ("train", "tests"):
+            assert open(os.path.join(d, f"{name}.csv")).read() == open(tmp_path / m.label / f"{name}.csv").read()
+        a, p = alone["windows"], pd.read_csv(os.path.join(d, "windows.csv"))
+        cols = [c for c in a.columns if c != "loss"]
+        assert len(a) and list(p.columns) == list(a.columns) and (p[cols].to_numpy() == a[cols].to_numpy()).all()
+        np.testing.assert_allclose(p["loss"], a["loss"], rtol=1e-6)
+        summary = json.load(open(os.path.join(d, "summary.json")))
+        assert summary["setting"] == m.setting and summary["agent"] == "cohac"
+        assert summary["final_success"] == alone["summary"]["final_success"]
+        assert config.ExperimentConfig.from_dict(json.load(open(os.path.join(d, "config.json")))) == m.config
+    claims = open(os.path.join(out, "claims.md")).read()
+    assert "fig5_3-smoke/cohac " in claims and "fig5_3-smoke/cohac_action" in claims
+
+
+def test_packing_groups_the_pendulum_grid_and_refuses_other_shapes():
+    """At 5 seeds the pendulum grid's 15 programs pack into 12: each preset's cohac beside its cohac_action."""
+    from cohac_jax.experiment import packing
+
+    spec = plan.Spec(plan.PENDULUM_GRID, 5)
+    assert len(plan.resolve(spec)) == 15
+    packed = plan.resolve(dataclasses.replace(spec, pack=True))
+    assert len(packed) == 12
+    pairs = [j.name for j in packed if "+" in j.name]
+    assert pairs == [
+        "fig5_3-cohac+fig5_3-cohac_action",
+        "fig5_9-cohac+fig5_9-cohac_action",
+        "fig5_11-cohac_5modules+fig5_11-cohac_action",
+    ]
+    runs = dict(presets.get("fig5_3").runs)
+    with pytest.raises(ConfigError, match=r"config 1 differs .*'agent'"):
+        packing.pack([runs["cohac"], runs["hac"]])
+    with pytest.raises(ConfigError, match="differs"):
+        packing.pack([runs["cohac"], runs["cohac"].replace(seeds=(0, 1))])

@@ -218,6 +218,27 @@ def of_setting(df: pd.DataFrame, k: int) -> pd.DataFrame:
     return df[df["setting"] == k] if len(df) and "setting" in df else df
 
 
+def write_setting(src: str, dst: str, k: int, runs_per_setting: int) -> None:
+    """Population setting k's tables of the results directory `src`, written to `dst` as setting k alone writes
+    them: its rows, `run` counted from 0, `setting` 0 (a table without that column is copied as it is)."""
+    for t in TABLES:
+        f = os.path.join(src, f"{t}.csv")
+        if not os.path.exists(f):
+            continue
+        df = pd.read_csv(f) if os.path.getsize(f) > 1 else pd.DataFrame()
+        if "setting" in df:
+            df = df[df["setting"] == k].copy()
+            df["run"] -= k * runs_per_setting
+            df["setting"] = 0
+        text = df.to_csv(index=False) if len(df.columns) else ",".join(KEY_COLUMNS[t]) + "\n"
+        atomic_write_text(os.path.join(dst, f"{t}.csv"), text)
+
+
+def setting_summary(summary: dict, k: int) -> dict:
+    """A population's summary.json -> setting k's: the run's facts with setting k's figures in place of the whole's."""
+    return {**{n: v for n, v in summary.items() if n != "settings"}, **summary["settings"][k]}
+
+
 def summarize(store: ResultsStore, n_modes: int, setting: int | None = None) -> dict:
     """Final-phase success per mode and overall; detector matched accuracy and modules used.
 

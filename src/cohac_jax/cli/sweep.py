@@ -148,6 +148,13 @@ def grid_cmd(
     precompile: Annotated[
         bool, typer.Option(help="first compile every program in processes side by side, into JAX's disk cache")
     ] = False,
+    pack: Annotated[
+        bool,
+        typer.Option(
+            help="agents that differ only in traced fields (hyper-parameters, the detector's window test) share "
+            "one program, each variant's tables still in its own folder"
+        ),
+    ] = False,
     progress: Progress = True,
 ) -> None:
     """Train every agent of every named preset at the same time on one device (one thread per program); an
@@ -159,7 +166,7 @@ def grid_cmd(
     from cohac_jax.grid import plan
 
     names = tuple(p + "-smoke" if smoke and not p.endswith(("-smoke", ".toml")) else p for p in preset)
-    spec = plan.Spec(names, seeds, episodes, tuple(set_ or ()), tuple(agent or ()))
+    spec = plan.Spec(names, seeds, episodes, tuple(set_ or ()), tuple(agent or ()), pack)
     try:
         plan.resolve(spec)  # every error before a process starts
         rec = grid.run_grid(

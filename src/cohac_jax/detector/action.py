@@ -35,7 +35,8 @@ the window; else spawn (while fewer than the cap are live): the new module start
 action rows take the window's estimated response G + B at once (a step Adam's bounded steps may need many windows
 for; a flipped B of size 1 at lr 3e-3 needs ~8), then it trains on the window,
 becomes active; when no slot is free, switch to the smallest rho. Then the active module trains on the window,
-as in the thesis. The fields are static (no new state): checkpoints of existing runs restore unchanged.
+as in the thesis. The fields are static (no new state): checkpoints of existing runs restore unchanged; a population
+that varies them carries them per run as data (`WindowTest`, `Detector.mixed_test`).
 """
 
 from __future__ import annotations
@@ -48,6 +49,7 @@ import jax.numpy as jnp
 from cohac_jax.detector.slots import set_slot, slot
 
 if TYPE_CHECKING:
+    from cohac_jax.detector.config import WindowTest
     from cohac_jax.detector.tracker import Detector, DetectorState
 
 Array = jax.Array
@@ -55,11 +57,19 @@ RIDGE = 1e-2  # ridge on each feature, relative to its mean square over the wind
 
 
 def control_mismatch(
-    det: Detector, params, obs: Array, action: Array, next_obs: Array, rows: Array, live: Array | None = None
+    det: Detector,
+    params,
+    obs: Array,
+    action: Array,
+    next_obs: Array,
+    rows: Array,
+    live: Array | None = None,
+    test: WindowTest | None = None,
 ):
     """rho_i (module docstring; on the obs rows `det.action_rows`, all if empty) of every slot on the window rows
     `rows`, shape (max_modules,), and each slot's action block B_i (all obs rows), shape (max_modules, action_dim,
-    obs_dim). `live` (the live slots) sets the gain floor's scale (`action_gain_floor`; all slots if None)."""
+    obs_dim). `live` (the live slots) sets the gain floor's scale (`action_gain_floor`; all slots if None). `test`
+    (a mixed population's run): its row mask and gain floor instead of the config's."""
     n = jnp.maximum(jnp.sum(rows), 1).astype(obs.dtype)
     m = rows.astype(obs.dtype)[:, None]
     X = jnp.concatenate([jnp.ones((obs.shape[0], 1), obs.dtype), obs, action], axis=1) * m  # (n, p)
@@ -78,24 +88,29 @@ def control_mismatch(
         B = beta[-ad:]  # (ad, d): the action block
         jac = jax.vmap(jax.jacfwd(lambda a, o: det.predict(p, o, a)), in_axes=(0, 0))(action, obs)  # (n, d, ad)
         G = jnp.sum(jnp.swapaxes(jac, 1, 2) * m[:, :, None], 0) / n  # (ad, d)
-        Br, Gr = (B, G) if not rows_read else (B[:, rows_read], G[:, rows_read])  # `action_rows`: the rows rho reads
+        if test is not None:  # a run's rows as a mask: zeros add nothing to the norms
+            Br, Gr = B * test.rows, G * test.rows
+        else:  # `action_rows`: the rows rho reads
+            Br, Gr = (B, G) if not rows_read else (B[:, rows_read], G[:, rows_read])
         return jnp.stack([jnp.linalg.norm(Br), jnp.linalg.norm(Gr), jnp.linalg.norm(Gr + Br)]), B
 
     norms, B = jax.vmap(one)(params)
     b, g, gb = norms[:, 0], norms[:, 1], norms[:, 2]
     # a gain below what the module's training resolves (a 50 kg pendulum's) makes the ratio noise: floor the
     # denominator at a fraction of the largest live module's gain
-    floor = det.cfg.action_gain_floor * jnp.max(jnp.where(True if live is None else live, g, 0.0))
+    f = det.cfg.action_gain_floor if test is None else test.gain_floor
+    floor = f * jnp.max(jnp.where(True if live is None else live, g, 0.0))
     return b / (g + gb + floor + 1e-12), B
 
 
 def _verdict(det: Detector, state: DetectorState, rho: Array) -> tuple[Array, Array, Array]:
     """Whether the window gets a verdict (after warm-up, at least `action_min_rows` rows: a full window always),
     the live slot with the smallest rho, and which slots explain the window."""
-    cfg, w = det.cfg, state.window
-    tested = (state.n_windows >= state.hp.warmup_windows) & (w.count >= min(cfg.action_min_rows, cfg.window))
+    cfg, w, t = det.cfg, state.window, state.test
+    min_rows, rho_max = (min(cfg.action_min_rows, cfg.window), cfg.action_rho) if t is None else (t.min_rows, t.rho)
+    tested = (state.n_windows >= state.hp.warmup_windows) & (w.count >= min_rows)
     best = jnp.argmin(jnp.where(state.live, rho, jnp.inf)).astype(jnp.int32)
-    return tested, best, rho < cfg.action_rho
+    return tested, best, rho < rho_max
 
 
 def update(det: Detector, state: DetectorState, key: Array) -> DetectorState:
@@ -106,7 +121,7 @@ def update(det: Detector, state: DetectorState, key: Array) -> DetectorState:
     rows = jnp.arange(cfg.window) < w.count
     sample = lambda k: det._sample_window(w, k)
 
-    rho, B = control_mismatch(det, state.params, w.obs, w.action, w.next_obs, rows, state.live)
+    rho, B = control_mismatch(det, state.params, w.obs, w.action, w.next_obs, rows, state.live, state.test)
     live, active = state.live, state.active
     tested, best, explained = _verdict(det, state, rho)
     wrong = tested & ~explained[active]
@@ -153,7 +168,7 @@ def judge(det: Detector, state: DetectorState) -> DetectorState:
     cfg = det.cfg
     w = state.window
     rows = jnp.arange(cfg.window) < w.count
-    rho, _ = control_mismatch(det, state.params, w.obs, w.action, w.next_obs, rows, state.live)
+    rho, _ = control_mismatch(det, state.params, w.obs, w.action, w.next_obs, rows, state.live, state.test)
     tested, best, explained = _verdict(det, state, rho)
     switch = tested & ~explained[state.active] & explained[best]
     one_hot = (jnp.arange(cfg.max_modules) == best).astype(jnp.float32)

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from cohac_jax.config import _Base, _choice, _fail, _float, _int
@@ -263,3 +264,38 @@ class DetectorHyper:
     def of(cls, cfg: DetectorConfig) -> DetectorHyper:
         f = lambda name: jnp.asarray(getattr(cfg, name), jnp.float32)
         return cls(*(f(n) for n in HYPER_FIELDS[:-1]), jnp.asarray(cfg.warmup_windows, jnp.int32))
+
+
+# ----------------------------------------------------------------------------------------------
+# The window test as per-run data (a population that varies it)
+# ----------------------------------------------------------------------------------------------
+# DetectorConfig fields a population may vary across its runs as data (`WindowTest`): the window test and its
+# companions, so that the thesis's detector and the action test train side by side in one program
+TEST_FIELDS = DEFAULT_TEST_FIELDS
+
+
+@struct.dataclass
+class WindowTest:
+    """One run's window test (`TEST_FIELDS`) as data: set in `DetectorState.test` only when a population varies those
+    fields (`Detector.mixed_test`); a single config keeps them static and its state has no such leaves."""
+
+    action: Array  # bool: the action-response test (`DetectorConfig.test == "action"`), else the thesis's
+    close: Array  # bool: `close_at_episode_end`
+    rho: Array  # float32: `action_rho`
+    rows: Array  # float32 (obs_dim,): 1 on the obs rows rho reads (`Detector.action_rows`; every row if empty)
+    min_rows: Array  # int32: min(`action_min_rows`, `window`)
+    gain_floor: Array  # float32: `action_gain_floor`
+
+    @classmethod
+    def of(cls, cfg: DetectorConfig, env_rows: tuple[int, ...], obs_dim: int) -> WindowTest:
+        rows = env_rows if cfg.action_rows == "env" else cfg.action_rows
+        mask = np.zeros(obs_dim, np.float32) if rows else np.ones(obs_dim, np.float32)
+        mask[list(rows)] = 1.0
+        return cls(
+            action=jnp.asarray(cfg.test == "action"),
+            close=jnp.asarray(cfg.close_at_episode_end),
+            rho=jnp.asarray(cfg.action_rho, jnp.float32),
+            rows=jnp.asarray(mask),
+            min_rows=jnp.asarray(min(cfg.action_min_rows, cfg.window), jnp.int32),
+            gain_floor=jnp.asarray(cfg.action_gain_floor, jnp.float32),
+        )

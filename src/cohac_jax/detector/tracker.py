@@ -51,7 +51,7 @@ from flax import struct
 from cohac_jax import replay
 from cohac_jax.config import _fail
 from cohac_jax.detector import action as detector_action
-from cohac_jax.detector.config import DetectorConfig, DetectorHyper
+from cohac_jax.detector.config import DetectorConfig, DetectorHyper, WindowTest
 from cohac_jax.detector.slots import select, set_slot, slot
 from cohac_jax.networks import MLP
 
@@ -91,6 +91,7 @@ class DetectorState:
     last_window_spawned: Array  # bool: a candidate went live
     loss_scale: Array = None  # type: ignore[assignment]  # float32: live modules' mean loss on the last window
     hp: DetectorHyper = None  # type: ignore[assignment]  # set by `Detector.init`
+    test: WindowTest | None = None  # `Detector.mixed_test` only: this run's window test as data
 
 
 # ----------------------------------------------------------------------------------------------
@@ -108,6 +109,10 @@ class Detector:
     # The env's obs rows that respond to its actions within a step (`Env.action_response_rows`; () = every row): what
     # the action test reads unless `cfg.action_rows` is given. Static: part of the compiled program, not the state.
     env_rows: tuple[int, ...] = ()
+    # The window test and its companions (`detector.config.TEST_FIELDS`) per run, in `DetectorState.test`, not in
+    # `cfg`: a population that varies them (the thesis's test beside the action test) then is one program. Both tests
+    # run at every window step and each run keeps its own; a single config leaves this off and compiles one.
+    mixed_test: bool = False
 
     def __post_init__(self) -> None:
         for name, rows in (("action_rows", self.action_rows), ("env_rows", self.env_rows)):
@@ -230,6 +235,7 @@ class Detector:
             last_window_spawned=jnp.zeros((), bool),
             loss_scale=jnp.zeros((), jnp.float32),
             hp=DetectorHyper.of(cfg),
+            test=WindowTest.of(cfg, self.env_rows, self.obs_dim) if self.mixed_test else None,
         )
 
     # --- per step (Alg 4.1 lines 6-16) --------------------------------------------------------------
@@ -269,19 +275,28 @@ class Detector:
     @property
     def closes_at_episode_end(self) -> bool:
         """`hac.acting.collect` then closes a pending window after every training episode (`window_pending`)."""
-        return self.cfg.close_at_episode_end
+        return self.mixed_test or self.cfg.close_at_episode_end
 
     def window_pending(self, state: DetectorState) -> Array:
-        return state.window.count > 0
+        pending = state.window.count > 0
+        return pending & state.test.close if self.mixed_test else pending
 
     @property
     def judges_in_tests(self) -> bool:
-        """`hac.acting.collect` then fills the window in test episodes too and closes it with `judge`."""
-        return self.cfg.test == "action"
+        """`hac.acting.collect` then fills the window in test episodes too (where `records_in_tests`) and closes it
+        with `judge`."""
+        return self.mixed_test or self.cfg.test == "action"
+
+    def records_in_tests(self, state: DetectorState) -> Array | bool:
+        """Whether a test episode fills this run's window (the action test's runs of a mixed population only)."""
+        return state.test.action if self.mixed_test else True
 
     def judge(self, state: DetectorState) -> DetectorState:
         """The window step of a test episode: switch only, nothing learns (`detector.action.judge`)."""
-        return detector_action.judge(self, state)
+        judged = detector_action.judge(self, state)
+        if not self.mixed_test:
+            return judged
+        return jax.tree_util.tree_map(lambda j, s: jnp.where(state.test.action, j, s), judged, state)
 
     # --- TrainModule (Alg 4.2) ----------------------------------------------------------------------
     def _train(
@@ -336,8 +351,15 @@ class Detector:
         return jax.lax.cond(self.window_full(state), self._update, lambda s, k: s, state, key)
 
     def _update(self, state: DetectorState, key: Array) -> DetectorState:
+        if self.mixed_test:  # each run's own test (under vmap both run, and each run keeps its own)
+            action = lambda s, k: detector_action.update(self, s, k)
+            return jax.lax.cond(state.test.action, action, self._thesis_update, state, key)
         if self.cfg.test == "action":  # beyond the thesis: the action-response test ("auto" resolved)
             return detector_action.update(self, state, key)
+        return self._thesis_update(state, key)
+
+    def _thesis_update(self, state: DetectorState, key: Array) -> DetectorState:
+        """The thesis's window step (Alg 4.1 lines 17-32)."""
         cfg, M, hp = self.cfg, self.cfg.max_modules, state.hp
         k_cand, k_active = jax.random.split(key)
         w = state.window

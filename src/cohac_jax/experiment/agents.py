@@ -19,6 +19,7 @@ Brax's own SAC and PPO (`brax_sac`, `brax_ppo`) are not built from these parts: 
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import jax
@@ -89,9 +90,11 @@ def make_agent(
     n_modes: int,
     moduled_level: int = 0,
     value_input: bool = False,
+    mixed_test: bool = False,
 ) -> Agent:
     """The agent `name` on `env` with `n_modes` hidden modes (the oracle and onehot agents see them). With
-    `value_input` (a drift) the oracle is one module fed the true drift position as an input instead."""
+    `value_input` (a drift) the oracle is one module fed the true drift position as an input instead. With
+    `mixed_test` the detector's window test is per-run data (`Detector.mixed_test`)."""
     check_agent(name, hac_cfg.levels, moduled_level, n_modes, detector_cfg)
     if name in ("ddpg", "flat_cohac"):
         # a flat agent's single level gets the whole action budget as its horizon (one call = the episode)
@@ -127,5 +130,7 @@ def make_agent(
         detector_cfg = detector_cfg.replace(persistent_buffer=True)
     kind = CusumDetector if detector_cfg.kind == "cusum" else Detector
     detector = kind(env.obs_dim, env.action_dim, detector_cfg, env_rows=env.action_response_rows)
+    if mixed_test:
+        detector = dataclasses.replace(detector, mixed_test=True)
     hac = build(env, hac_cfg, n_modules=per_level(detector_cfg.max_modules))
     return Agent(name, hac, Wiring(tracker=detector, moduled_level=moduled_level, n_modes=n_modes))

@@ -58,6 +58,10 @@ _DETECTOR_TRACED = detector_config.HYPER_FIELDS + tuple(
     f for f in C.HYPER_FIELDS if f not in detector_config.HYPER_FIELDS
 )
 POPULATION_FIELDS += tuple(f"detector.{f}" for f in _DETECTOR_TRACED[len(detector_config.HYPER_FIELDS) :])
+# and the softmax detector's window test with its companions, per run as data (`detector.config.WindowTest`): the
+# thesis's test and the action test side by side in one program
+TEST_POPULATION_FIELDS = tuple(f"detector.{f}" for f in detector_config.TEST_FIELDS)
+POPULATION_FIELDS += TEST_POPULATION_FIELDS
 
 
 @dataclass(frozen=True)
@@ -75,7 +79,7 @@ class ExperimentConfig(_Base):
     protocol: ProtocolConfig = field(default_factory=ProtocolConfig)
     seeds: tuple[int, ...] = (0, 1, 2, 3, 4)
     moduled_level: int = 0
-    population: tuple[dict[str, float], ...] = ()
+    population: tuple[dict[str, Any], ...] = ()
 
     def __post_init__(self) -> None:
         if isinstance(self.seeds, list):
@@ -127,6 +131,15 @@ class ExperimentConfig(_Base):
                         name,
                         f"keys among {list(POPULATION_FIELDS)} (shape-changing fields need separate programs)",
                     )
+            names = sorted(set(setting) & set(TEST_POPULATION_FIELDS))
+            if names and (self.agent not in ("cohac", "flat_cohac") or not self.detector.action_combines):
+                _fail(
+                    "ExperimentConfig",
+                    f"population[{k}]",
+                    names,
+                    "the window test's fields only for cohac or flat_cohac with the softmax detector and no "
+                    "persistent_buffer",
+                )
             try:
                 self.setting_config(k)  # validates every value's range
             except ConfigError as e:
@@ -163,6 +176,12 @@ class ExperimentConfig(_Base):
         """The population setting of every run."""
         return tuple(k for k in range(self.n_settings) for _ in self.seeds)
 
+    @property
+    def mixed_test(self) -> bool:
+        """Whether the population sets the detector's window test (`TEST_POPULATION_FIELDS`): then every run carries
+        its own test as data (`Detector.mixed_test`), and the thesis's test and the action test share one program."""
+        return any(n in TEST_POPULATION_FIELDS for setting in self.population for n in setting)
+
     def setting_config(self, k: int) -> ExperimentConfig:
         """This config with population setting k's values (and no population)."""
         setting = self.population[k] if self.population else {}
@@ -174,9 +193,10 @@ class ExperimentConfig(_Base):
         """The shape-determining part: traced fields set to their defaults and no seeds or population, so
         configs that differ only in traced values share one compiled program."""
         hac0, det0 = HacConfig(), DetectorConfig()
+        traced = _DETECTOR_TRACED + (detector_config.TEST_FIELDS if self.mixed_test else ())
         return dataclasses.replace(
             self,
             hac=self.hac.replace(**{f: getattr(hac0, f) for f in structure.HYPER_FIELDS}),
-            detector=self.detector.replace(**{f: getattr(det0, f) for f in _DETECTOR_TRACED}),
+            detector=self.detector.replace(**{f: getattr(det0, f) for f in traced}),
             population=(),
         )

@@ -175,7 +175,9 @@ def build_agent(cfg: ExperimentConfig) -> Agent:
     s = cfg.static_config()
     env = make_env(s.env.name, s.env.max_actions, s.env.physics)
     drifts = s.env.drift != "off"
-    agent = make_agent(s.agent, env, s.hac, s.detector, s.env.n_modes, s.moduled_level, value_input=drifts)
+    agent = make_agent(
+        s.agent, env, s.hac, s.detector, s.env.n_modes, s.moduled_level, value_input=drifts, mixed_test=cfg.mixed_test
+    )
     if s.env.in_episode:  # the mode switches or drifts at primitive training steps
         switch = StepSwitch(
             s.env.table, s.env.n_modes, s.env.switch_steps, s.env.schedule, s.env.drift, s.env.drift_steps
@@ -194,10 +196,21 @@ def run_hypers(cfg: ExperimentConfig) -> tuple[structure.HacHyper, detector_conf
     return stack(*hac), stack(*dets)
 
 
+def run_tests(agent: Agent, cfg: ExperimentConfig) -> detector_config.WindowTest | None:
+    """Every run's window test, stacked over runs, where the detector carries it as data (`Detector.mixed_test`)."""
+    det = agent.wiring.tracker
+    if not getattr(det, "mixed_test", False):
+        return None
+    settings = [cfg.setting_config(k).detector for k in range(cfg.n_settings)]
+    tests = [detector_config.WindowTest.of(settings[k], det.env_rows, det.obs_dim) for k in cfg.run_settings]
+    return jax.tree_util.tree_map(lambda *v: jnp.stack(v), *tests)
+
+
 def init_state(agent: Agent, cfg: ExperimentConfig) -> TrainState:
-    """Every run's initial state: networks from its seed, hyper-parameters from its setting."""
+    """Every run's initial state: networks from its seed, hyper-parameters (and a mixed population's window tests)
+    from its setting."""
     hac_hp, det_hp = run_hypers(cfg)
-    state = _init_runs(agent, jnp.asarray(cfg.run_seeds), hac_hp, det_hp)
+    state = _init_runs(agent, jnp.asarray(cfg.run_seeds), hac_hp, det_hp, run_tests(agent, cfg))
     if agent.wiring.switch is not None and agent.wiring.switch.drifts:  # a drift starts at the first mode
         runs = len(cfg.run_seeds)
         state = state.replace(
@@ -212,15 +225,19 @@ def init_state(agent: Agent, cfg: ExperimentConfig) -> TrainState:
 # jit (compiled once per agent and run count): every leaf gets its own buffer (eager vmap can alias equal
 # leaves, which donation rejects)
 @partial(jax.jit, static_argnums=(0,))
-def _init_runs(agent: Agent, seeds: jax.Array, hac_hp: structure.HacHyper, det_hp: PyTree) -> TrainState:
-    def one(seed, hac_hp, det_hp):
+def _init_runs(
+    agent: Agent, seeds: jax.Array, hac_hp: structure.HacHyper, det_hp: PyTree, det_test: PyTree = None
+) -> TrainState:
+    def one(seed, hac_hp, det_hp, det_test):
         state = agent.init(jax.random.PRNGKey(seed))
         state = state.replace(agent=state.agent.replace(hp=hac_hp))
         if state.tracker is not None:
             state = state.replace(tracker=state.tracker.replace(hp=det_hp))
+        if det_test is not None:
+            state = state.replace(tracker=state.tracker.replace(test=det_test))
         return state
 
-    return jax.vmap(one)(seeds, hac_hp, det_hp)
+    return jax.vmap(one)(seeds, hac_hp, det_hp, det_test)
 
 
 def runs_sharding(runs: int, devices: int | None = None) -> jax.sharding.NamedSharding | None:

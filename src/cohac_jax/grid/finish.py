@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import tarfile
 from typing import Any
@@ -18,7 +19,12 @@ def finish_members(states: list, out: str) -> None:
         for m in s.job.members:
             dst = os.path.join(out, m.preset, m.label)
             if s.status == "done" and os.path.exists(own):
-                link_file(own, os.path.join(dst, "summary.json"))
+                if m.setting is None:
+                    link_file(own, os.path.join(dst, "summary.json"))
+                else:  # a packed job: its member's setting
+                    with open(own) as f:
+                        summary = R.setting_summary(json.load(f), m.setting)
+                    R.atomic_write_json(os.path.join(dst, "summary.json"), summary)
                 continue
             d = R.load(dst)
             summary = R.summarize_frames(d["tests"], d["train"], d["windows"], n_modes=m.config.env.n_modes)

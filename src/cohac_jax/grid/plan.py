@@ -7,6 +7,7 @@ planning needs no process, no device and no compile, and every error surfaces he
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 from cohac_jax.config import ConfigError
@@ -19,11 +20,13 @@ PENDULUM_GRID = ("fig5_3", "fig5_5", "fig5_6", "fig5_9", "fig5_11", "fig5_12", "
 
 @dataclass(frozen=True)
 class Member:
-    """One preset label served by a job: its own (preset-resolved) config goes to its folder."""
+    """One preset label served by a job: its own (preset-resolved) config goes to its folder. In a packed job
+    (`Spec.pack`) `setting` is the population setting whose runs are this member's."""
 
     preset: str
     label: str
     config: ExperimentConfig
+    setting: int | None = None
 
 
 @dataclass(frozen=True)
@@ -44,6 +47,8 @@ class Spec:
     episodes: int | None = None
     overrides: tuple[str, ...] = ()
     agents: tuple[str, ...] = ()
+    # agents whose programs differ only in what a population traces per run share one program (`experiment.packing`)
+    pack: bool = False
 
 
 def resolve(spec: Spec) -> list[Job]:
@@ -83,4 +88,24 @@ def resolve(spec: Spec) -> list[Job]:
         raise ConfigError(f"grid: --agent {missing}: in none of the presets {list(spec.presets)}")
     if not jobs:
         raise ConfigError("grid: no agent to train")
-    return [Job(n, c, tuple(m)) for n, c, m in jobs.values()]
+    out = [Job(n, c, tuple(m)) for n, c, m in jobs.values()]
+    return pack_jobs(out) if spec.pack else out
+
+
+def pack_jobs(jobs: list[Job]) -> list[Job]:
+    """Jobs that can share a program (`packing.program_key`) merged into one, in the order of their first job: its
+    config the population of theirs (`packing.pack`), named by theirs joined with "+", every member tagged with its
+    setting. A job alone in its program stays as it was."""
+    from cohac_jax.experiment import packing
+
+    groups: dict[str, list[Job]] = {}
+    for j in jobs:
+        groups.setdefault(packing.program_key(j.config), []).append(j)
+    out = []
+    for group in groups.values():
+        if len(group) == 1:
+            out.append(group[0])
+            continue
+        members = tuple(dataclasses.replace(m, setting=k) for k, j in enumerate(group) for m in j.members)
+        out.append(Job("+".join(j.name for j in group), packing.pack([j.config for j in group]), members))
+    return out

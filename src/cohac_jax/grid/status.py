@@ -107,8 +107,15 @@ class JobState:
         return self.records[-1]["t"] + rem, known
 
     def export(self, out: str) -> None:
-        """Point every member's tables at this job's newest ones (hard links; copies across filesystems)."""
+        """Point every member's tables at this job's newest ones (hard links; copies across filesystems); a packed
+        job's member gets its own setting's rows (`results.write_setting`)."""
+        from cohac_jax.results import write_setting
+
         for m in self.job.members:
+            if m.setting is not None:
+                dst = os.path.join(out, m.preset, m.label)
+                write_setting(self.dir, dst, m.setting, len(self.job.config.seeds))
+                continue
             for name in TABLE_FILES:
                 src = os.path.join(self.dir, name)
                 if os.path.exists(src):

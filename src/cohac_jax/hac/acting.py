@@ -311,7 +311,7 @@ class Tracker(Protocol):
     def window_record(self, state: PyTree) -> dict[str, Array]: ...
 
     # optional: `closes_at_episode_end`, `window_pending`; `judges_in_tests` with `judge(state)` (a test episode's
-    # window step: switch only)
+    # window step: switch only) and `records_in_tests(state)` (whether a test episode fills the run's window)
 
 
 def _where_runs(mask: Array, new: PyTree, old: PyTree) -> PyTree:
@@ -490,7 +490,9 @@ def collect(
             n_sw = n_sw + (nxt != m_now).astype(jnp.int32)
             sw = (nxt, n_sw, u_modes, pos, t, ev_rows, ev_n, ev_last)
         if tracker is not None:
-            ts = jax.vmap(lambda *x: tracker.observe(*x, record=learn_tracker or judging))(
+            # a test episode fills the window of a run that judges it (every run, or a mixed population's action runs)
+            record = lambda s: learn_tracker or (judging and tracker.records_in_tests(s))
+            ts = jax.vmap(lambda s, *x: tracker.observe(s, *x, record=record(s)))(
                 ts, lead(o), lead(a), lead(o2), lead(running)
             )
             if learn_tracker:

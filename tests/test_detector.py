@@ -282,3 +282,31 @@ def test_config_messages_and_buffer_size():
     assert dataclasses.replace(cfg, known_modes=1).spawn_cap == 1
     with pytest.raises(dataclasses.FrozenInstanceError):
         cfg.window = 3
+
+
+def test_the_state_keeps_the_structure_that_existing_checkpoints_were_written_from():
+    """orbax restores a checkpoint only into the tree structure it was written from, None nodes included: a field
+    added to `DetectorState` would make every checkpoint written before it unrestorable (`--resume`, trained
+    policies). Per-run data of a new kind goes in a subclass, as a mixed population's window test does."""
+    from cohac_jax.detector.tracker import DetectorState, MixedDetectorState
+
+    fields = [f.name for f in dataclasses.fields(DetectorState)]
+    assert fields == [
+        "params",
+        "opt_state",
+        "init_params",
+        "live",
+        "active",
+        "lam",
+        "window",
+        "buffer",
+        "n_windows",
+        "last_window_active",
+        "last_window_loss",
+        "last_window_losses",
+        "last_window_n_live",
+        "last_window_spawned",
+        "loss_scale",
+        "hp",
+    ]
+    assert [f.name for f in dataclasses.fields(MixedDetectorState)] == [*fields, "test"]

@@ -103,10 +103,15 @@ def control_mismatch(
     return b / (g + gb + floor + 1e-12), B
 
 
+def run_test(state: DetectorState) -> WindowTest | None:
+    """A mixed population's run's own window test (`MixedDetectorState.test`); None: the config's."""
+    return getattr(state, "test", None)
+
+
 def _verdict(det: Detector, state: DetectorState, rho: Array) -> tuple[Array, Array, Array]:
     """Whether the window gets a verdict (after warm-up, at least `action_min_rows` rows: a full window always),
     the live slot with the smallest rho, and which slots explain the window."""
-    cfg, w, t = det.cfg, state.window, state.test
+    cfg, w, t = det.cfg, state.window, run_test(state)
     min_rows, rho_max = (min(cfg.action_min_rows, cfg.window), cfg.action_rho) if t is None else (t.min_rows, t.rho)
     tested = (state.n_windows >= state.hp.warmup_windows) & (w.count >= min_rows)
     best = jnp.argmin(jnp.where(state.live, rho, jnp.inf)).astype(jnp.int32)
@@ -121,7 +126,7 @@ def update(det: Detector, state: DetectorState, key: Array) -> DetectorState:
     rows = jnp.arange(cfg.window) < w.count
     sample = lambda k: det._sample_window(w, k)
 
-    rho, B = control_mismatch(det, state.params, w.obs, w.action, w.next_obs, rows, state.live, state.test)
+    rho, B = control_mismatch(det, state.params, w.obs, w.action, w.next_obs, rows, state.live, run_test(state))
     live, active = state.live, state.active
     tested, best, explained = _verdict(det, state, rho)
     wrong = tested & ~explained[active]
@@ -168,7 +173,7 @@ def judge(det: Detector, state: DetectorState) -> DetectorState:
     cfg = det.cfg
     w = state.window
     rows = jnp.arange(cfg.window) < w.count
-    rho, _ = control_mismatch(det, state.params, w.obs, w.action, w.next_obs, rows, state.live, state.test)
+    rho, _ = control_mismatch(det, state.params, w.obs, w.action, w.next_obs, rows, state.live, run_test(state))
     tested, best, explained = _verdict(det, state, rho)
     switch = tested & ~explained[state.active] & explained[best]
     one_hot = (jnp.arange(cfg.max_modules) == best).astype(jnp.float32)

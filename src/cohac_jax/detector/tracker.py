@@ -91,7 +91,15 @@ class DetectorState:
     last_window_spawned: Array  # bool: a candidate went live
     loss_scale: Array = None  # type: ignore[assignment]  # float32: live modules' mean loss on the last window
     hp: DetectorHyper = None  # type: ignore[assignment]  # set by `Detector.init`
-    test: WindowTest | None = None  # `Detector.mixed_test` only: this run's window test as data
+
+
+@struct.dataclass
+class MixedDetectorState(DetectorState):
+    """The state of a detector whose window test is per-run data (`Detector.mixed_test`). A subclass, not a field of
+    `DetectorState`: a checkpoint restores only into the tree structure it was written from (orbax compares them,
+    None nodes included), so every other run's state keeps the structure of the checkpoints already written."""
+
+    test: WindowTest = None  # type: ignore[assignment]  # this run's window test
 
 
 # ----------------------------------------------------------------------------------------------
@@ -218,7 +226,8 @@ class Detector:
             row = dict(obs=jnp.zeros(self.obs_dim), action=jnp.zeros(self.action_dim), next_obs=jnp.zeros(self.obs_dim))
             buffer = replay.init(row, cfg.buffer_size, M)
         zero_i = jnp.zeros((), jnp.int32)
-        return DetectorState(
+        mixed = dict(test=WindowTest.of(cfg, self.env_rows, self.obs_dim)) if self.mixed_test else {}
+        return (MixedDetectorState if self.mixed_test else DetectorState)(
             params=params,
             opt_state=jax.vmap(self.tx.init)(params),
             init_params=params,
@@ -235,7 +244,7 @@ class Detector:
             last_window_spawned=jnp.zeros((), bool),
             loss_scale=jnp.zeros((), jnp.float32),
             hp=DetectorHyper.of(cfg),
-            test=WindowTest.of(cfg, self.env_rows, self.obs_dim) if self.mixed_test else None,
+            **mixed,
         )
 
     # --- per step (Alg 4.1 lines 6-16) --------------------------------------------------------------

@@ -109,16 +109,16 @@ def test_claims_table_numbers_match_their_records(path, opts, row):
     root = opts["root"]
     text = " ".join(row.values())
     checked = 0
-    for label, mean, half in re.findall(r"`([\w/]+)` " + NUM + r" ± " + NUM, text):
+    for label, mean, half in re.findall(r"`([\w/-]+)` " + NUM + r" ± " + NUM, text):
         check_success(summary_of(os.path.join(root, label)), mean, half, label)
         checked += 1
-    for label, modes in re.findall(r"`([\w/]+)` per mode ([\d. /]+\d)", text):
+    for label, modes in re.findall(r"`([\w/-]+)` per mode ([\d. /]+\d)", text):
         check_per_mode(summary_of(os.path.join(root, label)), modes, label)
         checked += 1
-    for label, acc in re.findall(r"`([\w/]+)` accuracy " + NUM, text):
+    for label, acc in re.findall(r"`([\w/-]+)` accuracy " + NUM, text):
         check_accuracy(summary_of(os.path.join(root, label)), acc, label)
         checked += 1
-    for label, mods in re.findall(r"`([\w/]+)` modules \[([\d, ]+)\]", text):
+    for label, mods in re.findall(r"`([\w/-]+)` modules \[([\d, ]+)\]", text):
         used = summary_of(os.path.join(root, label))["modules_used"]
         assert [int(x) for x in mods.split(",")] == list(used), f"{label}: modules {used}, printed [{mods}]"
         checked += 1

@@ -24,7 +24,8 @@ Policies:
             and the ant reaches its goal in every mode (within a few hundred actions); the modes differ only
             in how the action moves the state, which is what the detector must see (an earlier
             mode-blind gait never ended a flipped-mode episode).
-No trained ant policy yet (it needs a trained ant HAC checkpoint: a GPU run).
+A trained ant policy (`trained`, `bench.streams`) is a results directory's checkpoint rolled out under MJX, such as
+the CPU-size cohac run of the README (`cohac train --preset fig5_4-cpu --agent cohac --seeds 2 --out DIR`).
 """
 
 from __future__ import annotations

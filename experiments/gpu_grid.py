@@ -15,8 +15,8 @@ kept for the figures and archive), into
 (every preset's tables, summaries, figures, claims.md, grid.json, grid.log; rewritten every 60 s while the
 grid runs; over 15 MiB it comes as grid.tar.gz.part00, part01, ...: `cat grid.tar.gz.part* | tar xz`),
 grid.json, claims.md and grid.log. Check it at smoke size on a CPU with `--smoke --ret runs/gpu_grid_smoke`.
-`--pack` trains the agents that differ only in traced fields (each preset's cohac beside its cohac_action) as one
-program (`cohac grid --pack`: the pendulum grid's 15 programs at 5 seeds become 12).
+The agents that differ only in traced fields (each preset's cohac beside its cohac_action) train as one program
+(`cohac grid`'s packing: the pendulum grid's 15 programs at 5 seeds become 12; `--no-pack`: one per agent).
 Other ways to share the GPU, for a comparison: `--procs N` (the programs spread over N processes; four
 processes measured 0.6x one's summed throughput on an H200) and `--mps` (several processes under CUDA's MPS
 daemon, whose kernels then share one context; not yet tried there).
@@ -68,7 +68,10 @@ def main() -> None:
     ap.add_argument("--set", dest="sets", action="append", default=[], help="SECTION.FIELD=VALUE for every agent")
     ap.add_argument("--smoke", action="store_true", help="the presets' -smoke variants (a CPU check)")
     ap.add_argument(
-        "--pack", action="store_true", help="agents that differ only in traced fields share one program (plan.Spec)"
+        "--no-pack",
+        dest="pack",
+        action="store_false",
+        help="a program per agent (default: agents that differ only in traced fields share one, plan.Spec.pack)",
     )
     ap.add_argument("--mps", action="store_true", help="run the workers under CUDA MPS (untested; see mps_start)")
     ap.add_argument(

@@ -152,9 +152,9 @@ def grid_cmd(
         bool,
         typer.Option(
             help="agents that differ only in traced fields (hyper-parameters, the detector's window test) share "
-            "one program, each variant's tables still in its own folder"
+            "one program, each variant's tables still in its own folder (--no-pack: a program per agent)"
         ),
-    ] = False,
+    ] = True,
     progress: Progress = True,
 ) -> None:
     """Train every agent of every named preset at the same time on one device (one thread per program); an

@@ -92,7 +92,7 @@ def _load() -> float:
     return os.getloadavg()[0]
 
 
-def time_chunk(cfg: ExperimentConfig) -> tuple[float, float, int, int]:
+def _time_chunk(cfg: ExperimentConfig) -> tuple[float, float, int, int]:
     """(compile_s, steady-state seconds, primitive steps, episodes) of one training chunk of `cfg`."""
     agent = protocol.build_agent(cfg)
     modes = jnp.asarray(protocol.training_modes(cfg))
@@ -129,14 +129,14 @@ def bench_training(
     load0 = _load()
     if stage is not None:
         stage(f"runs {runs}: compile and time a chunk")
-    compile_s, secs, steps, eps = time_chunk(cfg)
+    compile_s, secs, steps, eps = _time_chunk(cfg)
     streams = runs * envs_per_run
     share = ms_per_action = ms_all = None
     if update_share:
         if stage is not None:
             stage(f"runs {runs}: the same without updates")
         no_upd = cfg.replace(hac=cfg.hac.replace(updates_per_episode=0))
-        _, secs0, steps0, _ = time_chunk(no_upd)
+        _, secs0, steps0, _ = _time_chunk(no_upd)
         # the no-update variant may run episodes of other lengths: compare time per primitive step
         share = max(0.0, 1.0 - (secs0 / max(steps0, 1)) / (secs / max(steps, 1)))
         ms_per_action = 1e3 * secs0 * streams / max(steps0, 1)

@@ -117,7 +117,7 @@ class Detector:
     # The env's obs rows that respond to its actions within a step (`Env.action_response_rows`; () = every row): what
     # the action test reads unless `cfg.action_rows` is given. Static: part of the compiled program, not the state.
     env_rows: tuple[int, ...] = ()
-    # The window test and its companions (`detector.config.TEST_FIELDS`) per run, in `DetectorState.test`, not in
+    # The window test and its companions (`detector.config.TEST_FIELDS`) per run, in `MixedDetectorState.test`, not in
     # `cfg`: a population that varies them (the thesis's test beside the action test) then is one program. Both tests
     # run at every window step and each run keeps its own; a single config leaves this off and compiles one.
     mixed_test: bool = False

@@ -21,23 +21,10 @@ import statistics
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
+from cohac_jax.bench.training import compiled_chunk
 from cohac_jax.experiment import packing, presets
-from cohac_jax.experiment import programs as protocol
-
-
-def _program(cfg):
-    agent = protocol.build_agent(cfg)
-    modes = jnp.asarray(protocol.training_modes(cfg))
-    state = protocol.init_state(agent, cfg)
-    t = time.perf_counter()
-    compiled = protocol.train_chunk.lower(agent, cfg.env.modes, cfg.protocol.envs_per_run, state, modes).compile()
-    compile_s = time.perf_counter() - t
-    state, m = compiled(state, modes)  # warm-up: buffers fill, every code path runs once
-    jax.block_until_ready(m)
-    return compiled, modes, state, compile_s
 
 
 def main() -> None:
@@ -62,7 +49,7 @@ def main() -> None:
     names = [*labels, "packed"]
     progs = {}
     for name, cfg in zip(names, [*cfgs, packed], strict=True):
-        progs[name] = list(_program(cfg))
+        progs[name] = list(compiled_chunk(cfg))
         print(f"{name:>14}: {cfg.runs:3d} runs, compile {progs[name][3]:6.1f} s", flush=True)
     secs: dict[str, list[float]] = {n: [] for n in names}
     steps: dict[str, list[int]] = {n: [] for n in names}

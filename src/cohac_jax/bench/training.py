@@ -92,16 +92,23 @@ def _load() -> float:
     return os.getloadavg()[0]
 
 
-def _time_chunk(cfg: ExperimentConfig) -> tuple[float, float, int, int]:
-    """(compile_s, steady-state seconds, primitive steps, episodes) of one training chunk of `cfg`."""
+def compiled_chunk(cfg: ExperimentConfig) -> tuple[Any, jax.Array, Any, float]:
+    """`cfg`'s training chunk compiled and run once (the warm-up: buffers fill, every code path runs once):
+    (compiled program, its modes argument, the state after the warm-up, compile seconds)."""
     agent = protocol.build_agent(cfg)
     modes = jnp.asarray(protocol.training_modes(cfg))
     state = protocol.init_state(agent, cfg)
     t = time.perf_counter()
     compiled = protocol.train_chunk.lower(agent, cfg.env.modes, cfg.protocol.envs_per_run, state, modes).compile()
     compile_s = time.perf_counter() - t
-    state, m = compiled(state, modes)  # warm-up: buffers fill, every code path runs once
+    state, m = compiled(state, modes)
     jax.block_until_ready(m)
+    return compiled, modes, state, compile_s
+
+
+def _time_chunk(cfg: ExperimentConfig) -> tuple[float, float, int, int]:
+    """(compile_s, steady-state seconds, primitive steps, episodes) of one training chunk of `cfg`."""
+    compiled, modes, state, compile_s = compiled_chunk(cfg)
     t = time.perf_counter()
     state, m = compiled(state, modes)
     jax.block_until_ready(m)
